@@ -1,0 +1,1 @@
+"""The vehicle agent: pulls tasks, trains locally, uploads model updates."""

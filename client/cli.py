@@ -1,0 +1,52 @@
+"""Run a vehicle client that trains on its own data and sends only model updates."""
+
+from __future__ import annotations
+
+import argparse
+import random
+import threading
+
+import torch
+
+from fedvru.client.agent import VehicleAgent
+from fedvru.client.config import ClientConfig
+from fedvru.client.connection import Backoff, FederationConnection
+from fedvru.common.cli import add_config_file_argument
+from fedvru.common.config import add_config_arguments, config_from_args
+from fedvru.common.datasets import DatasetProvider, files_shard, synthetic_shard
+
+CONFIG_SECTION = "client"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_file_argument(parser)
+    parser.add_argument("--torch-threads", type=int, default=1, help="CPU threads for local training (default: 1)")
+    add_config_arguments(parser, ClientConfig)
+
+
+def dataset_provider(config: ClientConfig) -> DatasetProvider:
+    if config.dataset == "ethucy":
+        assert config.data_path is not None
+        return files_shard(config.data_path, config.shard_index, config.num_shards)
+    return synthetic_shard(config.shard_index, config.num_shards, config.data_seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(ClientConfig, args, CONFIG_SECTION)
+    torch.set_num_threads(max(1, args.torch_threads))
+    stop = threading.Event()
+    rng = random.Random()
+    connection = FederationConnection(
+        config.server_address,
+        rpc_timeout_s=config.rpc_timeout_s,
+        backoff=Backoff(config.initial_backoff_s, config.max_backoff_s, rng),
+        stop=stop,
+        chunk_bytes=config.chunk_bytes,
+    )
+    agent = VehicleAgent(config, dataset_provider(config), connection, stop, rng)
+    try:
+        agent.run()
+    finally:
+        stop.set()
+        connection.close()
+    return 0

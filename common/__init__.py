@@ -1,0 +1,1 @@
+"""Code shared by server and client: codec, config, data, models, training, metrics."""

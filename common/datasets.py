@@ -1,0 +1,202 @@
+"""Dataset providers: where a vehicle client's train and test windows come from.
+
+A provider yields windows of its own scenes only, so a fleet of providers over different
+domains (or different recordings) is a non-IID federated partition. Without a given split,
+each scene is cut by time: the first ``TRAIN_FRACTION`` of its time span trains, the rest tests;
+windows are cut from each part separately so none straddles the split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from fedvru.common.ethucy import ethucy_files, read_ethucy_file, windows_from_rows
+from fedvru.common.synthetic import DOMAINS, crowd_spec, simulate_crowd
+from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
+
+TEST_FRACTION = 0.2
+TRAIN_FRACTION = 1.0 - TEST_FRACTION
+# At 60 s a client's train split holds 750-2450 agent-trajectories (means over seeds 0-9: plaza
+# 1110, crosswalk 1260, campus 1320, sidewalk 1990) and its test split 60-300: a local epoch of a
+# small LSTM takes a couple of seconds on CPU.
+DEFAULT_DURATION_S = 60.0
+# The shortest scene whose test split still spans one window.
+MIN_DURATION_S = SEQ_LEN / FRAME_RATE_HZ / TEST_FRACTION
+
+
+class EmptyShardError(ValueError):
+    """A provider or shard that yields no trajectory window."""
+
+
+@runtime_checkable
+class DatasetProvider(Protocol):
+    """The local data of one vehicle client."""
+
+    @property
+    def domain(self) -> str:
+        """Where the data comes from: a synthetic domain or a recording folder's name."""
+        ...
+
+    def train_windows(self) -> list[SceneWindow]: ...
+
+    def test_windows(self) -> list[SceneWindow]: ...
+
+
+def time_slice(rows: np.ndarray, start_fraction: float, stop_fraction: float) -> np.ndarray:
+    """Rows whose frame lies in ``[start, stop)`` fractions of the rows' time span.
+
+    A stop of 1 includes the last frame, so consecutive slices partition the scene.
+    """
+    if rows.shape[0] == 0:
+        return rows
+    frames = rows[:, 0]
+    first_frame, last_frame = float(frames.min()), float(frames.max())
+    span = last_frame - first_frame
+    above = frames >= first_frame + start_fraction * span
+    below = frames <= last_frame if stop_fraction >= 1.0 else frames < first_frame + stop_fraction * span
+    return rows[above & below]
+
+
+def split_by_time(rows: np.ndarray, scene: str) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    """Windows of the first ``TRAIN_FRACTION`` of the time span and of the rest."""
+    return (
+        windows_from_rows(time_slice(rows, 0.0, TRAIN_FRACTION), scene),
+        windows_from_rows(time_slice(rows, TRAIN_FRACTION, 1.0), scene),
+    )
+
+
+def _check_shard(index: int, num_clients: int) -> None:
+    if num_clients < 1 or not 0 <= index < num_clients:
+        raise ValueError(f"shard index must satisfy 0 <= index < num_clients, got {index} of {num_clients}")
+
+
+def _nonempty(windows: list[SceneWindow], split: str, source: str) -> list[SceneWindow]:
+    if not windows:
+        raise EmptyShardError(
+            f"{source} yields no {split} window: no agent is present at {SEQ_LEN} consecutive frames"
+        )
+    return windows
+
+
+class SyntheticCrowdProvider:
+    """Windows of one simulated scene of a crowd domain; simulated once, on first use."""
+
+    def __init__(self, domain: str, seed: int, duration_s: float = DEFAULT_DURATION_S) -> None:
+        crowd_spec(domain)
+        if duration_s < MIN_DURATION_S:
+            raise ValueError(
+                f"duration_s must be at least {MIN_DURATION_S:g} s so that the test split holds a window, "
+                f"got {duration_s:g}"
+            )
+        self._domain = domain
+        self.seed = seed
+        self.duration_s = duration_s
+
+    @property
+    def domain(self) -> str:
+        return self._domain
+
+    @cached_property
+    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+        scene = f"{self._domain}-seed{self.seed}"
+        train, test = split_by_time(simulate_crowd(self._domain, self.duration_s, self.seed), scene)
+        source = f"synthetic {self._domain} scene of {self.duration_s:g} s (seed {self.seed})"
+        return _nonempty(train, "train", source), _nonempty(test, "test", source)
+
+    def train_windows(self) -> list[SceneWindow]:
+        return self._splits[0]
+
+    def test_windows(self) -> list[SceneWindow]:
+        return self._splits[1]
+
+
+@dataclass(frozen=True)
+class _FileSlice:
+    """A time range of one trajectory file, as fractions of its time span."""
+
+    path: Path
+    start_fraction: float = 0.0
+    stop_fraction: float = 1.0
+
+    def rows(self) -> np.ndarray:
+        return time_slice(read_ethucy_file(self.path), self.start_fraction, self.stop_fraction)
+
+
+def _deal(files: list[Path], index: int, num_clients: int) -> list[_FileSlice]:
+    """Client ``index``'s part: whole files round-robin, or a time range of every file if too few."""
+    if len(files) >= num_clients:
+        return [_FileSlice(path) for path in files[index::num_clients]]
+    return [_FileSlice(path, index / num_clients, (index + 1) / num_clients) for path in files]
+
+
+def _windows_of(parts: list[_FileSlice]) -> list[SceneWindow]:
+    return [window for part in parts for window in windows_from_rows(part.rows(), part.path.stem)]
+
+
+class EthUcyFilesProvider:
+    """Windows of ETH/UCY-format files: a folder, a Social GAN ``train/``+``test/`` folder, or a file.
+
+    With ``train/`` and ``test/`` subfolders those splits are used (``val/`` is ignored);
+    otherwise every file is split by time. ``shard_index`` of ``num_shards`` selects one
+    client's share (see :func:`files_shard`). Files are read on first use.
+    """
+
+    def __init__(self, path: str | Path, shard_index: int = 0, num_shards: int = 1) -> None:
+        _check_shard(shard_index, num_shards)
+        root = Path(path)
+        self._source = f"{root}" if num_shards == 1 else f"shard {shard_index} of {num_shards} of {root}"
+        self._domain = root.name if root.is_dir() else root.stem
+        self._test_parts: list[_FileSlice] | None = None  # None: test on the end of each part
+        if (root / "train").is_dir() and (root / "test").is_dir():
+            self._parts = _deal(ethucy_files(root / "train"), shard_index, num_shards)
+            self._test_parts = _deal(ethucy_files(root / "test"), shard_index, num_shards)
+        else:
+            files = [root] if root.is_file() else ethucy_files(root)
+            self._parts = _deal(files, shard_index, num_shards)
+
+    @property
+    def domain(self) -> str:
+        return self._domain
+
+    @cached_property
+    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+        if self._test_parts is None:
+            parts = [split_by_time(part.rows(), part.path.stem) for part in self._parts]
+            train = [window for part_train, _ in parts for window in part_train]
+            test = [window for _, part_test in parts for window in part_test]
+        else:
+            train, test = _windows_of(self._parts), _windows_of(self._test_parts)
+        return _nonempty(train, "train", self._source), _nonempty(test, "test", self._source)
+
+    def train_windows(self) -> list[SceneWindow]:
+        return self._splits[0]
+
+    def test_windows(self) -> list[SceneWindow]:
+        return self._splits[1]
+
+
+def client_seed(seed: int, index: int) -> int:
+    """A client's own simulation seed, independent across clients of one fleet seed."""
+    return int(np.random.SeedSequence((seed, index)).generate_state(1)[0])
+
+
+def synthetic_shard(
+    index: int, num_clients: int, seed: int, duration_s: float = DEFAULT_DURATION_S
+) -> SyntheticCrowdProvider:
+    """Client ``index`` of a synthetic fleet: domain ``DOMAINS[index % len(DOMAINS)]``, own seed."""
+    _check_shard(index, num_clients)
+    return SyntheticCrowdProvider(DOMAINS[index % len(DOMAINS)], client_seed(seed, index), duration_s)
+
+
+def files_shard(path: str | Path, index: int, num_clients: int) -> EthUcyFilesProvider:
+    """Client ``index`` of a fleet sharing a folder (or file) of ETH/UCY recordings.
+
+    Sorted files are dealt round-robin when there are at least ``num_clients``; otherwise each
+    file is cut into ``num_clients`` consecutive time ranges and the client takes range ``index``.
+    """
+    return EthUcyFilesProvider(path, shard_index=index, num_shards=num_clients)

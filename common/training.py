@@ -1,0 +1,207 @@
+"""Local training and evaluation, shared by the vehicle client and in-process benchmarks.
+
+Each vehicle minimises the FedProx objective (Li et al., "Federated Optimization in Heterogeneous
+Networks", MLSys 2020) ``loss + mu/2 * ||w - w_global||^2`` with Adam, starting from the received
+global weights; ``mu = 0`` is plain FedAvg local training (McMahan et al., AISTATS 2017). A time
+budget lets slow vehicles return partial work instead of becoming stragglers, as FedProx allows.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from fedvru.common.metrics import displacement_errors
+from fedvru.common.models import TrajectoryBatch, TrajectoryModel, collate_windows
+from fedvru.common.windows import SceneWindow
+
+
+@dataclass(frozen=True)
+class LocalTrainingConfig:
+    """How one vehicle trains in one round."""
+
+    epochs: int = 1
+    batch_size: int = 16  # windows per batch (agents of a window stay together)
+    learning_rate: float = 1e-3
+    proximal_mu: float = 0.0  # FedProx mu; 0 = FedAvg
+    time_budget_s: float | None = None  # stop early, keep the partial work
+    grad_clip_norm: float | None = 1.0
+    seed: int = 0
+    slowdown: float = 1.0  # simulated slower hardware: sleep (slowdown - 1) x step time after each step
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs} and {self.batch_size}")
+        if self.learning_rate <= 0 or self.proximal_mu < 0 or self.slowdown < 1:
+            raise ValueError(
+                "need learning_rate > 0, proximal_mu >= 0 and slowdown >= 1, got "
+                f"{self.learning_rate}, {self.proximal_mu} and {self.slowdown}"
+            )
+
+
+@dataclass(frozen=True)
+class LocalTrainingResult:
+    """What a vehicle reports with its update."""
+
+    num_examples: int  # agent trajectories in the training windows (the aggregation weight)
+    local_steps: int
+    epochs_completed: float
+    mean_loss: float  # mean task loss (without the proximal term) over the steps; NaN if no step
+    duration_s: float
+    budget_exhausted: bool
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Agent-weighted means over an evaluation set."""
+
+    num_examples: int
+    ade_m: float
+    fde_m: float
+    loss: float
+
+
+def snapshot_parameters(model: nn.Module) -> dict[str, Tensor]:
+    """Detached copies of the trainable parameters: the FedProx anchor ``w_global``.
+
+    A copy is essential: aliasing the live parameters (or keeping them in the autograd graph)
+    makes the proximal term identically zero or gradient-free.
+    """
+    return {name: param.detach().clone() for name, param in model.named_parameters() if param.requires_grad}
+
+
+def proximal_term(model: nn.Module, global_params: Mapping[str, Tensor]) -> Tensor:
+    """FedProx's ``sum_layers ||w - w_global||^2`` (squared L2) over the trainable parameters.
+
+    Its gradient is ``2 (w - w_global)``: ``mu/2`` times it pulls each weight back by ``mu (w - w_global)``.
+    """
+    terms = []
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        if name not in global_params:
+            raise KeyError(f"global parameters lack trainable parameter {name!r}")
+        terms.append((param - global_params[name].detach()).pow(2).sum())
+    return torch.stack(terms).sum()
+
+
+def train_local(
+    model: TrajectoryModel, windows: Sequence[SceneWindow], config: LocalTrainingConfig
+) -> LocalTrainingResult:
+    """Train ``model`` in place on ``windows``, starting from its current (global) weights.
+
+    Adam starts afresh every call (optimiser state is not federated). Windows are reshuffled every
+    epoch by a NumPy generator seeded with ``config.seed`` (the process RNGs are untouched). Before
+    each step, training stops if the elapsed time plus the mean step time so far would exceed the
+    budget; the first step, having no estimate, is undone if it overruns the budget, so a budget
+    too short for one step yields ``local_steps == 0``. The budget and ``duration_s`` cover the
+    training loop, not the setup: a process's first Adam construction imports ``torch._dynamo``
+    (over a second), which must not eat a vehicle's first round.
+    """
+    if not windows:
+        raise ValueError("train_local needs at least one training window")
+    global_params = snapshot_parameters(model)
+    initial_state = copy.deepcopy(model.state_dict())
+    trainable = [param for param in model.parameters() if param.requires_grad]
+    optimizer = torch.optim.Adam(trainable, lr=config.learning_rate)
+    started_s = time.perf_counter()
+    rng = np.random.default_rng(config.seed)
+    orders = (rng.permutation(len(windows)) for _ in range(config.epochs))
+    batches = (chunk for order in orders for chunk in _chunks(order, config.batch_size))
+    losses: list[float] = []
+    steps_duration_s = 0.0
+    budget_exhausted = False
+    was_training = model.training
+    model.train()
+    for batch_indices in batches:
+        step_estimate_s = steps_duration_s / len(losses) if losses else 0.0
+        elapsed_s = time.perf_counter() - started_s
+        if config.time_budget_s is not None and elapsed_s + step_estimate_s > config.time_budget_s:
+            budget_exhausted = True
+            break
+        step_started_s = time.perf_counter()
+        batch = collate_windows([windows[index] for index in batch_indices])
+        losses.append(_fedprox_step(model, batch, optimizer, global_params, config))
+        if config.slowdown > 1:
+            time.sleep((config.slowdown - 1) * (time.perf_counter() - step_started_s))
+        steps_duration_s += time.perf_counter() - step_started_s
+        first_step_overran = (
+            len(losses) == 1
+            and config.time_budget_s is not None
+            and time.perf_counter() - started_s > config.time_budget_s
+        )
+        if first_step_overran:
+            model.load_state_dict(initial_state)
+            losses.clear()
+            budget_exhausted = True
+            break
+    model.train(was_training)
+    return LocalTrainingResult(
+        num_examples=sum(window.num_agents for window in windows),
+        local_steps=len(losses),
+        epochs_completed=len(losses) / math.ceil(len(windows) / config.batch_size),
+        mean_loss=float(np.mean(losses)) if losses else math.nan,
+        duration_s=time.perf_counter() - started_s,
+        budget_exhausted=budget_exhausted,
+    )
+
+
+def _fedprox_step(
+    model: TrajectoryModel,
+    batch: TrajectoryBatch,
+    optimizer: torch.optim.Optimizer,
+    global_params: Mapping[str, Tensor],
+    config: LocalTrainingConfig,
+) -> float:
+    """One Adam step on the FedProx objective; returns the task loss (without the proximal term)."""
+    optimizer.zero_grad(set_to_none=True)
+    task_loss = model.loss(batch)
+    objective = task_loss
+    if config.proximal_mu > 0:
+        objective = task_loss + config.proximal_mu / 2 * proximal_term(model, global_params)
+    objective.backward()
+    if config.grad_clip_norm is not None:
+        nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+    optimizer.step()
+    return float(task_loss.detach())
+
+
+def evaluate(
+    model: TrajectoryModel, windows: Sequence[SceneWindow], batch_size: int = 64
+) -> EvaluationResult:
+    """Agent-weighted ADE, FDE (metres) and loss of ``model.predict`` over ``windows``, in order."""
+    if not windows:
+        raise ValueError("evaluate needs at least one window")
+    ade_sum_m = fde_sum_m = loss_sum = 0.0
+    num_agents = 0
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        for batch_indices in _chunks(np.arange(len(windows)), batch_size):
+            batch = collate_windows([windows[index] for index in batch_indices])
+            ade_m, fde_m = displacement_errors(model.predict(batch), batch.future_m)
+            ade_sum_m += float(ade_m.sum())
+            fde_sum_m += float(fde_m.sum())
+            loss_sum += float(model.loss(batch)) * batch.num_agents
+            num_agents += batch.num_agents
+    model.train(was_training)
+    if num_agents == 0:
+        raise ValueError("evaluate needs windows holding at least one agent")
+    return EvaluationResult(
+        num_examples=num_agents,
+        ade_m=ade_sum_m / num_agents,
+        fde_m=fde_sum_m / num_agents,
+        loss=loss_sum / num_agents,
+    )
+
+
+def _chunks(indices: np.ndarray, size: int) -> Iterator[np.ndarray]:
+    for start in range(0, len(indices), size):
+        yield indices[start : start + size]

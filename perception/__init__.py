@@ -1,0 +1,1 @@
+"""On-vehicle perception (detection, tracking, trajectory building)."""

@@ -1,0 +1,1 @@
+"""The aggregation server: gRPC transport -> federation service -> pure strategies and storage."""

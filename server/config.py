@@ -1,0 +1,86 @@
+"""Server settings: one frozen dataclass, documented field by field (``fedvru server --help``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from fedvru.common.config import require, setting
+
+EncodingName = Literal["raw", "fp16", "int8", "topk"]
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    listen_address: str = setting("127.0.0.1:50051", "gRPC address to listen on (use 0.0.0.0:PORT in a container)")
+    metrics_address: str = setting("127.0.0.1", "address of the Prometheus metrics endpoint")
+    metrics_port: int = setting(9100, "port of the Prometheus metrics endpoint (0 disables it)")
+    state_dir: Path = setting(Path("fedvru-state"), "folder holding models, round journal and strategy state")
+    num_rounds: int = setting(10, "rounds to complete before the federation finishes (0: run until stopped)")
+    seed: int = setting(0, "seed of client sampling and of the initial model")
+    model: str = setting("lstm-ed", "registry name of the trajectory model")
+    model_hparams_json: str = setting("{}", "model hyper-parameters as a JSON object")
+    strategy: Literal["fedavg", "fedprox"] = setting("fedprox", "aggregation strategy")
+    proximal_mu: float = setting(0.01, "FedProx proximal coefficient mu sent to clients (fedprox only)")
+    server_learning_rate: float = setting(1.0, "step size applied to the averaged delta")
+    server_momentum: float = setting(0.0, "server momentum on the averaged delta (FedAvgM); 0 disables")
+    local_epochs: int = setting(1, "local epochs per fit task")
+    batch_size: int = setting(16, "windows per local training batch")
+    learning_rate: float = setting(1e-3, "client learning rate")
+    update_encoding: EncodingName = setting("raw", "encoding clients use for their update")
+    topk_fraction: float = setting(0.01, "fraction of values a top-k sparse update keeps per tensor")
+    update_kind: Literal["delta", "full"] = setting("delta", "clients send weight deltas or full weights")
+    min_available_clients: int = setting(2, "connected clients needed before a round starts")
+    min_available_timeout_s: float = setting(60.0, "how long one wait for available clients lasts before it is counted and retried")
+    fraction_fit: float = setting(1.0, "fraction of available clients sampled per round")
+    min_fit_clients: int = setting(2, "fewest clients sampled per round")
+    over_selection: float = setting(1.0, "sample this many times the target and keep the fastest (FedScale uses 1.3)")
+    min_fit_results: int = setting(1, "quorum: updates needed for a round to succeed at its deadline")
+    round_timeout_s: float = setting(60.0, "fit deadline; the round closes with what arrived by then")
+    eval_every: int = setting(1, "run federated evaluation every N rounds (0 disables)")
+    fraction_evaluate: float = setting(1.0, "fraction of available clients asked to evaluate")
+    min_evaluate_clients: int = setting(1, "fewest clients asked to evaluate")
+    eval_timeout_s: float = setting(30.0, "deadline of an evaluation phase")
+    heartbeat_interval_s: float = setting(10.0, "how often clients send a heartbeat")
+    offline_after_missed_heartbeats: int = setting(2, "a client silent for this many intervals counts as disconnected")
+    max_long_poll_s: float = setting(20.0, "longest a task pull is held open")
+    no_task_retry_s: float = setting(0.5, "retry hint sent with an empty pull")
+    chunk_bytes: int = setting(1 << 20, "bytes per model download chunk")
+    max_chunk_bytes: int = setting(4 << 20, "largest upload chunk accepted")
+    max_update_bytes: int = setting(256 << 20, "largest serialized update accepted")
+    grpc_workers: int = setting(64, "gRPC worker threads (each waiting pull holds one)")
+
+    def __post_init__(self) -> None:
+        require(self.num_rounds >= 0, "num_rounds must be >= 0")
+        require(self.min_available_clients >= 1, "min_available_clients must be >= 1")
+        require(self.min_fit_clients >= 1, "min_fit_clients must be >= 1")
+        require(0.0 < self.fraction_fit <= 1.0, "fraction_fit must be in (0, 1]")
+        require(0.0 < self.fraction_evaluate <= 1.0, "fraction_evaluate must be in (0, 1]")
+        require(self.over_selection >= 1.0, "over_selection must be >= 1")
+        require(self.min_fit_results >= 1, "min_fit_results must be >= 1")
+        require(self.round_timeout_s > 0 and self.eval_timeout_s > 0, "round and eval timeouts must be > 0")
+        require(self.min_available_timeout_s > 0, "min_available_timeout_s must be > 0")
+        require(self.eval_every >= 0, "eval_every must be >= 0")
+        require(self.proximal_mu >= 0, "proximal_mu must be >= 0")
+        require(self.server_learning_rate > 0, "server_learning_rate must be > 0")
+        require(0.0 <= self.server_momentum < 1.0, "server_momentum must be in [0, 1)")
+        require(self.local_epochs >= 1 and self.batch_size >= 1, "local_epochs and batch_size must be >= 1")
+        require(self.learning_rate > 0, "learning_rate must be > 0")
+        require(0.0 < self.topk_fraction <= 1.0, "topk_fraction must be in (0, 1]")
+        require(self.heartbeat_interval_s > 0 and self.offline_after_missed_heartbeats >= 1, "heartbeat settings must be positive")
+        require(self.max_long_poll_s > 0 and self.no_task_retry_s >= 0, "long-poll settings must be positive")
+        require(0 < self.chunk_bytes <= self.max_chunk_bytes, "chunk_bytes must be in (0, max_chunk_bytes]")
+        require(self.max_update_bytes > 0, "max_update_bytes must be > 0")
+        require(self.grpc_workers >= 4, "grpc_workers must be >= 4")
+        require(0 <= self.metrics_port < 65536, "metrics_port must be a port number")
+        try:
+            hparams = json.loads(self.model_hparams_json)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"model_hparams_json is not valid JSON: {error}") from None
+        require(isinstance(hparams, dict), "model_hparams_json must be a JSON object")
+
+    @property
+    def model_hparams(self) -> dict[str, object]:
+        return json.loads(self.model_hparams_json)

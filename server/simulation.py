@@ -1,0 +1,245 @@
+"""Simulate a fleet on this machine: one server and N vehicle processes over real gRPC on loopback.
+
+Each vehicle holds its own non-IID shard (one synthetic domain each, or a slice of a folder of
+ETH/UCY files). Slow vehicles and dropouts can be configured so that stragglers and partial
+participation show in the per-round table and in ``history.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from tqdm import tqdm
+
+from fedvru.server.service import round_history
+from fedvru.server.store import StateStore
+
+log = logging.getLogger(__name__)
+
+SERVER_READY_TIMEOUT_S = 120.0
+CLIENT_EXIT_TIMEOUT_S = 60.0
+TABLE_COLUMNS = (
+    ("round", "{:>5}"), ("selected", "{:>8}"), ("completed", "{:>9}"), ("late", "{:>4}"), ("train_loss", "{:>10}"),
+    ("ade", "{:>6}"), ("fde", "{:>6}"), ("duration_s", "{:>10}"), ("bytes_up", "{:>10}"), ("bytes_down", "{:>10}"),
+)
+
+
+@dataclass(frozen=True)
+class SimulationPlan:
+    clients: int
+    rounds: int
+    out_dir: Path
+    data: Path | None
+    seed: int
+    strategy: str
+    proximal_mu: float
+    fraction_fit: float
+    round_timeout_s: float
+    local_epochs: int
+    update_encoding: str
+    max_slowdown: float
+    dropout_probability: float
+    eval_every: int
+
+    def slowdown_of(self, index: int) -> float:
+        """Vehicles get evenly spread slowdowns from 1 (the fastest) to ``max_slowdown``."""
+        if self.clients == 1:
+            return 1.0
+        return 1.0 + (self.max_slowdown - 1.0) * index / (self.clients - 1)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--clients", type=int, default=5, help="number of vehicle processes (default: 5)")
+    parser.add_argument("--rounds", type=int, default=10, help="federated rounds to run (default: 10)")
+    parser.add_argument("--out", type=Path, default=Path("fedvru-sim"), help="output folder (default: fedvru-sim)")
+    parser.add_argument("--data", type=Path, default=None, help="folder of ETH/UCY-format files instead of synthetic crowds")
+    parser.add_argument("--seed", type=int, default=0, help="seed of data, sampling and model (default: 0)")
+    parser.add_argument("--strategy", choices=["fedavg", "fedprox"], default="fedprox", help="default: fedprox")
+    parser.add_argument("--proximal-mu", type=float, default=0.01, help="FedProx mu (default: 0.01)")
+    parser.add_argument("--fraction-fit", type=float, default=1.0, help="fraction of vehicles sampled per round (default: 1)")
+    parser.add_argument("--round-timeout-s", type=float, default=30.0, help="round deadline in seconds (default: 30)")
+    parser.add_argument("--local-epochs", type=int, default=1, help="local epochs per round (default: 1)")
+    parser.add_argument("--update-encoding", choices=["raw", "fp16", "int8", "topk"], default="raw", help="default: raw")
+    parser.add_argument("--max-slowdown", type=float, default=1.0, help="slowest vehicle is this many times slower (default: 1)")
+    parser.add_argument("--dropout", type=float, default=0.0, help="probability a vehicle drops a task (default: 0)")
+    parser.add_argument("--eval-every", type=int, default=1, help="federated evaluation every N rounds (default: 1)")
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _wait_until_serving(address: str, server: subprocess.Popen, log_path: Path) -> None:
+    deadline = time.monotonic() + SERVER_READY_TIMEOUT_S
+    with grpc.insecure_channel(address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        while time.monotonic() < deadline:
+            if server.poll() is not None:
+                raise RuntimeError(f"the server exited with code {server.returncode}; see {log_path}")
+            try:
+                reply = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=1.0)
+                if reply.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                time.sleep(0.2)
+    raise RuntimeError(f"the server did not become ready within {SERVER_READY_TIMEOUT_S:.0f} s; see {log_path}")
+
+
+def _format_cell(name: str, value: object) -> str:
+    if value is None:
+        return "-"
+    if name in ("train_loss", "ade", "fde"):
+        return f"{value:.3f}"
+    if name == "duration_s":
+        return f"{value:.1f}"
+    return str(value)
+
+
+def format_row(entry: dict[str, object]) -> str:
+    return " ".join(fmt.format(_format_cell(name, entry.get(name))) for name, fmt in TABLE_COLUMNS)
+
+
+def format_header() -> str:
+    return " ".join(fmt.format(name) for name, fmt in TABLE_COLUMNS)
+
+
+def server_command(plan: SimulationPlan, address: str, metrics_port: int) -> list[str]:
+    settings = {
+        "listen_address": address,
+        "metrics_port": metrics_port,
+        "state_dir": plan.out_dir / "server-state",
+        "num_rounds": plan.rounds,
+        "seed": plan.seed,
+        "strategy": plan.strategy,
+        "proximal_mu": plan.proximal_mu,
+        "fraction_fit": plan.fraction_fit,
+        "min_available_clients": plan.clients,
+        "min_fit_clients": 1,
+        "min_fit_results": 1,
+        "round_timeout_s": plan.round_timeout_s,
+        "eval_timeout_s": plan.round_timeout_s,
+        "local_epochs": plan.local_epochs,
+        "update_encoding": plan.update_encoding,
+        "eval_every": plan.eval_every,
+        "heartbeat_interval_s": 2.0,
+        "max_long_poll_s": 5.0,
+    }
+    flags = [f"--{name.replace('_', '-')}={value}" for name, value in settings.items()]
+    return [sys.executable, "-m", "fedvru.server", *flags]
+
+
+def client_command(plan: SimulationPlan, index: int, address: str) -> list[str]:
+    command = [
+        sys.executable, "-m", "fedvru.client",
+        f"--server-address={address}",
+        f"--state-dir={plan.out_dir / 'clients' / f'vehicle-{index}'}",
+        f"--shard-index={index}",
+        f"--num-shards={plan.clients}",
+        f"--data-seed={plan.seed}",
+        f"--train-seed={plan.seed * 1000 + index}",
+        f"--slowdown={plan.slowdown_of(index)}",
+        f"--dropout-probability={plan.dropout_probability}",
+        "--long-poll-s=5",
+    ]
+    if plan.data is not None:
+        command += ["--dataset=ethucy", f"--data-path={plan.data}"]
+    return command
+
+
+def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
+    """Run the whole fleet to completion and return the per-round history."""
+    state_dir = plan.out_dir / "server-state"
+    if state_dir.exists():
+        raise ValueError(f"{plan.out_dir} already holds a simulation; choose another --out")
+    if plan.data is not None and not plan.data.exists():
+        raise FileNotFoundError(f"--data {plan.data} does not exist")
+    logs = plan.out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    address = f"127.0.0.1:{_free_port()}"
+    metrics_port = _free_port()
+    processes: list[subprocess.Popen] = []
+    log_files = []
+
+    def spawn(command: list[str], name: str) -> subprocess.Popen:
+        handle = (logs / f"{name}.log").open("w")
+        log_files.append(handle)
+        process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT)
+        processes.append(process)
+        return process
+
+    try:
+        server = spawn(server_command(plan, address, metrics_port), "server")
+        _wait_until_serving(address, server, logs / "server.log")
+        for index in range(plan.clients):
+            spawn(client_command(plan, index, address), f"vehicle-{index}")
+        sys.stdout.write(
+            f"fleet of {plan.clients} vehicles on {address}; metrics on http://127.0.0.1:{metrics_port}/metrics; "
+            f"logs in {logs}\n{format_header()}\n"
+        )
+        store = StateStore(state_dir)
+        shown = 0
+        with tqdm(total=plan.rounds, desc="rounds", unit="round", file=sys.stderr, leave=False) as progress:
+            while True:
+                history = round_history(store.rounds())
+                for entry in history[shown:]:
+                    tqdm.write(format_row(entry), file=sys.stdout)
+                progress.update(len(history) - shown)
+                shown = len(history)
+                if server.poll() is not None:
+                    break
+                time.sleep(0.5)
+        history = round_history(store.rounds())
+        store.close()
+        if server.returncode != 0:
+            raise RuntimeError(f"the server exited with code {server.returncode}; see {logs / 'server.log'}")
+        for client in processes[1:]:
+            try:
+                client.wait(CLIENT_EXIT_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("a vehicle did not exit after the federation finished; terminating it")
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.terminate()
+        for process in processes:
+            process.wait()
+        for handle in log_files:
+            handle.close()
+    (plan.out_dir / "history.json").write_text(json.dumps(history, indent=2) + "\n")
+    sys.stdout.write(f"wrote {plan.out_dir / 'history.json'}\n")
+    return history
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.clients < 1 or args.rounds < 1:
+        raise ValueError("--clients and --rounds must be >= 1")
+    plan = SimulationPlan(
+        clients=args.clients,
+        rounds=args.rounds,
+        out_dir=args.out,
+        data=args.data,
+        seed=args.seed,
+        strategy=args.strategy,
+        proximal_mu=args.proximal_mu,
+        fraction_fit=args.fraction_fit,
+        round_timeout_s=args.round_timeout_s,
+        local_epochs=args.local_epochs,
+        update_encoding=args.update_encoding,
+        max_slowdown=args.max_slowdown,
+        dropout_probability=args.dropout,
+        eval_every=args.eval_every,
+    )
+    history = simulate(plan)
+    return 0 if len(history) == plan.rounds else 1

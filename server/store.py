@@ -1,0 +1,418 @@
+"""Durable federation state: SQLite for records, atomically written files for tensors.
+
+The server process keeps nothing that matters only in memory: model versions (with hashes),
+the round counter, strategy state and the journal of accepted updates are all here, so a
+``kill -9`` at any moment loses nothing that was acknowledged. A tensor file is written and
+renamed into place before the row that refers to it is committed; a file without a row is
+an orphan that is never read.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from fedvru.common.codec import decode_state, encode_state, state_sha256
+from fedvru.common.files import atomic_write
+from fedvru.proto import tensor_pb2
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS models (
+    version INTEGER PRIMARY KEY, sha256 TEXT NOT NULL, round INTEGER NOT NULL, created_unix REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS clients (
+    client_id TEXT PRIMARY KEY, num_train_examples INTEGER NOT NULL, num_test_examples INTEGER NOT NULL,
+    domain TEXT NOT NULL, encodings TEXT NOT NULL, registered_unix REAL NOT NULL, left INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS rounds (
+    round INTEGER NOT NULL, attempt INTEGER NOT NULL, phase TEXT NOT NULL,
+    model_version INTEGER NOT NULL, results_wanted INTEGER NOT NULL, deadline_unix REAL NOT NULL,
+    started_unix REAL NOT NULL, closed_unix REAL, stats TEXT NOT NULL DEFAULT '{}',
+    PRIMARY KEY (round, attempt));
+CREATE TABLE IF NOT EXISTS tasks (
+    task_id TEXT PRIMARY KEY, round INTEGER NOT NULL, attempt INTEGER NOT NULL, kind TEXT NOT NULL,
+    client_id TEXT NOT NULL, model_version INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS updates (
+    task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
+    attempt INTEGER NOT NULL, num_examples INTEGER NOT NULL, train_loss REAL, bytes_up INTEGER NOT NULL,
+    accepted_unix REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS evaluations (
+    task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
+    num_examples INTEGER NOT NULL, ade_m REAL NOT NULL, fde_m REAL NOT NULL, loss REAL NOT NULL);
+"""
+
+PHASE_FIT = "fit"
+PHASE_EVALUATE = "evaluate"
+PHASE_DONE = "done"
+PHASE_FAILED = "failed"
+OPEN_PHASES = (PHASE_FIT, PHASE_EVALUATE)
+
+KEEP_MODEL_FILES = 5
+
+
+@dataclass(frozen=True)
+class ClientRecord:
+    client_id: str
+    num_train_examples: int
+    num_test_examples: int
+    domain: str
+    encodings: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class TaskRecord:
+    task_id: str
+    round: int
+    attempt: int
+    kind: str
+    client_id: str
+    model_version: int
+
+
+@dataclass(frozen=True)
+class AcceptedUpdate:
+    task_id: str
+    client_id: str
+    num_examples: int
+    train_loss: float | None
+    bytes_up: int
+
+
+@dataclass(frozen=True)
+class EvaluationRecord:
+    task_id: str
+    client_id: str
+    num_examples: int
+    ade_m: float
+    fde_m: float
+    loss: float
+
+
+@dataclass
+class RoundRecord:
+    round: int
+    attempt: int
+    phase: str
+    model_version: int
+    results_wanted: int
+    deadline_unix: float
+    started_unix: float
+    closed_unix: float | None
+    stats: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ModelSnapshot:
+    version: int
+    sha256: str
+    round: int
+    state: dict[str, torch.Tensor]
+    model_name: str
+    model_hparams_json: str
+
+
+class StateStore:
+    """The SQLite-backed store of one federation run (thread-safe)."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.state_dir = Path(state_dir)
+        self._models_dir = self.state_dir / "models"
+        self._updates_dir = self.state_dir / "updates"
+        for folder in (self._models_dir, self._updates_dir):
+            folder.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        self._db = sqlite3.connect(self.state_dir / "federation.sqlite3", check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
+    def _query(self, sql: str, params: tuple[object, ...] = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, params).fetchall()
+
+    # -- models -------------------------------------------------------------------------
+
+    def _model_path(self, version: int) -> Path:
+        return self._models_dir / f"model-{version:06d}.pb"
+
+    def _strategy_path(self, version: int) -> Path:
+        return self._models_dir / f"strategy-{version:06d}.pb"
+
+    def _write_tensors(self, path: Path, state: Mapping[str, torch.Tensor], **fields: object) -> None:
+        message = tensor_pb2.ModelState(tensors=encode_state(state, tensor_pb2.ENCODING_RAW), **fields)
+        atomic_write(path, message.SerializeToString())
+
+    @staticmethod
+    def _read_tensors(path: Path) -> tuple[tensor_pb2.ModelState, dict[str, torch.Tensor]]:
+        message = tensor_pb2.ModelState.FromString(path.read_bytes())
+        return message, decode_state(message.tensors)
+
+    def initialize(self, model_name: str, model_hparams_json: str, state: Mapping[str, torch.Tensor]) -> None:
+        """Record the run's model and version 0, unless the state folder already has a run."""
+        existing = dict(self._query("SELECT key, value FROM meta"))
+        if existing:
+            if (existing["model_name"], existing["model_hparams_json"]) != (model_name, model_hparams_json):
+                raise ValueError(
+                    f"state folder {self.state_dir} holds a run of model {existing['model_name']} "
+                    f"{existing['model_hparams_json']}, not {model_name} {model_hparams_json}; use another state_dir"
+                )
+            return
+        digest = state_sha256(state)
+        self._write_tensors(
+            self._model_path(0), state, version=0, sha256=digest, model_name=model_name, model_hparams_json=model_hparams_json
+        )
+        with self._transaction() as db:
+            db.executemany(
+                "INSERT INTO meta VALUES (?, ?)", [("model_name", model_name), ("model_hparams_json", model_hparams_json)]
+            )
+            db.execute("INSERT INTO models VALUES (0, ?, 0, ?)", (digest, time.time()))
+
+    def latest_model(self) -> ModelSnapshot:
+        version, digest, round_number = self._query("SELECT version, sha256, round FROM models ORDER BY version DESC LIMIT 1")[0]
+        message, state = self._read_tensors(self._model_path(version))
+        if state_sha256(state) != digest:
+            raise RuntimeError(f"model file of version {version} does not match its recorded hash {digest}")
+        return ModelSnapshot(version, digest, round_number, state, message.model_name, message.model_hparams_json)
+
+    def strategy_state(self, version: int) -> dict[str, torch.Tensor]:
+        path = self._strategy_path(version)
+        return self._read_tensors(path)[1] if path.exists() else {}
+
+    def model_file_bytes(self, version: int) -> bytes:
+        return self._model_path(version).read_bytes()
+
+    # -- clients ------------------------------------------------------------------------
+
+    def save_client(self, client: ClientRecord) -> None:
+        with self._transaction() as db:
+            db.execute(
+                "INSERT INTO clients VALUES (?, ?, ?, ?, ?, ?, 0) ON CONFLICT(client_id) DO UPDATE SET "
+                "num_train_examples=excluded.num_train_examples, num_test_examples=excluded.num_test_examples, "
+                "domain=excluded.domain, encodings=excluded.encodings, left=0",
+                (
+                    client.client_id,
+                    client.num_train_examples,
+                    client.num_test_examples,
+                    client.domain,
+                    json.dumps(list(client.encodings)),
+                    time.time(),
+                ),
+            )
+
+    def mark_left(self, client_id: str) -> None:
+        with self._transaction() as db:
+            db.execute("UPDATE clients SET left=1 WHERE client_id=?", (client_id,))
+
+    def clients(self) -> dict[str, ClientRecord]:
+        rows = self._query(
+            "SELECT client_id, num_train_examples, num_test_examples, domain, encodings FROM clients WHERE left=0"
+        )
+        return {row[0]: ClientRecord(row[0], row[1], row[2], row[3], tuple(json.loads(row[4]))) for row in rows}
+
+    # -- rounds -------------------------------------------------------------------------
+
+    def open_round(self, record: RoundRecord, tasks: list[TaskRecord]) -> None:
+        with self._transaction() as db:
+            db.execute(
+                "INSERT INTO rounds VALUES (?, ?, ?, ?, ?, ?, ?, NULL, ?)",
+                (
+                    record.round,
+                    record.attempt,
+                    record.phase,
+                    record.model_version,
+                    record.results_wanted,
+                    record.deadline_unix,
+                    record.started_unix,
+                    json.dumps(record.stats),
+                ),
+            )
+            self._insert_tasks(db, tasks)
+
+    @staticmethod
+    def _insert_tasks(db: sqlite3.Connection, tasks: list[TaskRecord]) -> None:
+        db.executemany(
+            "INSERT INTO tasks VALUES (?, ?, ?, ?, ?, ?)",
+            [(t.task_id, t.round, t.attempt, t.kind, t.client_id, t.model_version) for t in tasks],
+        )
+
+    def start_evaluation(self, record: RoundRecord, tasks: list[TaskRecord]) -> None:
+        with self._transaction() as db:
+            db.execute(
+                "UPDATE rounds SET phase=?, deadline_unix=?, results_wanted=? WHERE round=? AND attempt=?",
+                (PHASE_EVALUATE, record.deadline_unix, record.results_wanted, record.round, record.attempt),
+            )
+            self._insert_tasks(db, tasks)
+
+    def _round_from_row(self, row: tuple) -> RoundRecord:
+        return RoundRecord(*row[:8], stats=json.loads(row[8]))
+
+    def open_round_record(self) -> RoundRecord | None:
+        placeholders = ",".join("?" for _ in OPEN_PHASES)
+        rows = self._query(f"SELECT * FROM rounds WHERE phase IN ({placeholders})", OPEN_PHASES)
+        if len(rows) > 1:
+            raise RuntimeError(f"state folder {self.state_dir} has {len(rows)} open rounds; it is corrupt")
+        return self._round_from_row(rows[0]) if rows else None
+
+    def completed_rounds(self) -> int:
+        return int(self._query("SELECT COALESCE(MAX(round), 0) FROM rounds WHERE phase=?", (PHASE_DONE,))[0][0])
+
+    def failed_attempts(self, round_number: int) -> int:
+        return int(self._query("SELECT COUNT(*) FROM rounds WHERE round=? AND phase=?", (round_number, PHASE_FAILED))[0][0])
+
+    def tasks(self, round_number: int, attempt: int, kind: str) -> list[TaskRecord]:
+        rows = self._query(
+            "SELECT * FROM tasks WHERE round=? AND attempt=? AND kind=? ORDER BY task_id", (round_number, attempt, kind)
+        )
+        return [TaskRecord(*row) for row in rows]
+
+    def task(self, task_id: str) -> TaskRecord | None:
+        rows = self._query("SELECT * FROM tasks WHERE task_id=?", (task_id,))
+        return TaskRecord(*rows[0]) if rows else None
+
+    def task_round_phase(self, task: TaskRecord) -> str:
+        return str(self._query("SELECT phase FROM rounds WHERE round=? AND attempt=?", (task.round, task.attempt))[0][0])
+
+    # -- the journal of accepted work ----------------------------------------------------
+
+    def _update_path(self, task_id: str) -> Path:
+        return self._updates_dir / f"{task_id}.pb"
+
+    def journal_update(self, task: TaskRecord, update: AcceptedUpdate, delta: Mapping[str, torch.Tensor]) -> None:
+        """Make an accepted update durable: once this returns it survives any crash."""
+        self._write_tensors(self._update_path(task.task_id), delta)
+        with self._transaction() as db:
+            db.execute(
+                "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    task.task_id,
+                    task.client_id,
+                    task.round,
+                    task.attempt,
+                    update.num_examples,
+                    update.train_loss,
+                    update.bytes_up,
+                    time.time(),
+                ),
+            )
+
+    def accepted_updates(self, round_number: int, attempt: int) -> list[AcceptedUpdate]:
+        rows = self._query(
+            "SELECT task_id, client_id, num_examples, train_loss, bytes_up FROM updates "
+            "WHERE round=? AND attempt=? ORDER BY accepted_unix",
+            (round_number, attempt),
+        )
+        return [AcceptedUpdate(*row) for row in rows]
+
+    def is_accepted(self, task_id: str) -> bool:
+        return bool(self._query("SELECT 1 FROM updates WHERE task_id=?", (task_id,)))
+
+    def load_delta(self, task_id: str) -> dict[str, torch.Tensor]:
+        return self._read_tensors(self._update_path(task_id))[1]
+
+    def record_evaluation(self, task: TaskRecord, result: EvaluationRecord) -> None:
+        with self._transaction() as db:
+            db.execute(
+                "INSERT INTO evaluations VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (task.task_id, task.client_id, task.round, result.num_examples, result.ade_m, result.fde_m, result.loss),
+            )
+
+    def evaluations(self, round_number: int) -> list[EvaluationRecord]:
+        rows = self._query(
+            "SELECT task_id, client_id, num_examples, ade_m, fde_m, loss FROM evaluations WHERE round=?", (round_number,)
+        )
+        return [EvaluationRecord(*row) for row in rows]
+
+    def is_evaluated(self, task_id: str) -> bool:
+        return bool(self._query("SELECT 1 FROM evaluations WHERE task_id=?", (task_id,)))
+
+    # -- closing rounds -----------------------------------------------------------------
+
+    def commit_round(
+        self,
+        record: RoundRecord,
+        new_state: Mapping[str, torch.Tensor],
+        strategy_state: Mapping[str, torch.Tensor],
+        next_phase: str,
+    ) -> int:
+        """Store the aggregated model as the next version and close the round's fit phase."""
+        version = record.model_version + 1
+        digest = state_sha256(new_state)
+        meta = dict(self._query("SELECT key, value FROM meta"))
+        self._write_tensors(
+            self._model_path(version),
+            new_state,
+            version=version,
+            sha256=digest,
+            model_name=meta["model_name"],
+            model_hparams_json=meta["model_hparams_json"],
+        )
+        self._write_tensors(self._strategy_path(version), strategy_state)
+        with self._transaction() as db:
+            db.execute("INSERT OR REPLACE INTO models VALUES (?, ?, ?, ?)", (version, digest, record.round, time.time()))
+            self._close_row(db, record, next_phase)
+        self._remove_update_files(record)
+        self._prune_model_files(version)
+        return version
+
+    def close_round(self, record: RoundRecord, phase: str) -> None:
+        """Close a round with no new model: a failed fit attempt or a finished evaluation."""
+        with self._transaction() as db:
+            self._close_row(db, record, phase)
+        if phase == PHASE_FAILED:
+            self._remove_update_files(record)
+
+    @staticmethod
+    def _close_row(db: sqlite3.Connection, record: RoundRecord, phase: str) -> None:
+        closed = record.closed_unix if record.closed_unix is not None else time.time()
+        db.execute(
+            "UPDATE rounds SET phase=?, closed_unix=?, stats=? WHERE round=? AND attempt=?",
+            (phase, closed, json.dumps(record.stats), record.round, record.attempt),
+        )
+
+    def add_to_round_stat(self, round_number: int, attempt: int, stat: str, amount: int) -> None:
+        """Count something that happens after a round closed (a late update) in that round."""
+        with self._transaction() as db:
+            row = db.execute("SELECT stats FROM rounds WHERE round=? AND attempt=?", (round_number, attempt)).fetchone()
+            stats = json.loads(row[0])
+            stats[stat] = int(stats.get(stat, 0)) + amount
+            db.execute(
+                "UPDATE rounds SET stats=? WHERE round=? AND attempt=?", (json.dumps(stats), round_number, attempt)
+            )
+
+    def _remove_update_files(self, record: RoundRecord) -> None:
+        for update in self.accepted_updates(record.round, record.attempt):
+            self._update_path(update.task_id).unlink(missing_ok=True)
+
+    def _prune_model_files(self, newest_version: int) -> None:
+        for path in self._models_dir.glob("*.pb"):
+            version = int(path.stem.split("-")[1])
+            if version <= newest_version - KEEP_MODEL_FILES:
+                path.unlink(missing_ok=True)
+
+    def rounds(self) -> list[RoundRecord]:
+        return [self._round_from_row(row) for row in self._query("SELECT * FROM rounds ORDER BY round, attempt")]
+
+    def model_versions(self) -> list[tuple[int, str, int]]:
+        return [tuple(row) for row in self._query("SELECT version, sha256, round FROM models ORDER BY version")]

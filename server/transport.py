@@ -1,0 +1,263 @@
+"""gRPC transport: unpack requests, call the federation service, map refusals to status codes.
+
+Nothing here decides anything about rounds or models. A request whose bytes do not parse is
+not left to gRPC's generic INTERNAL error: the deserializers are wrapped so that the handler
+answers INVALID_ARGUMENT naming the message type, and counts it.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import grpc
+from google.protobuf.message import DecodeError
+
+from fedvru.common.codec import split_bytes
+from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
+from fedvru.server.errors import ErrorKind, RequestRejected
+from fedvru.server.service import EvaluationReport, FederationService, Registration
+from fedvru.server.strategy import ClientFitSettings
+from fedvru.server.telemetry import ServerTelemetry
+
+STATUS_OF_KIND = {
+    ErrorKind.INVALID_ARGUMENT: grpc.StatusCode.INVALID_ARGUMENT,
+    ErrorKind.NOT_FOUND: grpc.StatusCode.NOT_FOUND,
+    ErrorKind.ALREADY_EXISTS: grpc.StatusCode.ALREADY_EXISTS,
+    ErrorKind.FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
+    ErrorKind.PERMISSION_DENIED: grpc.StatusCode.PERMISSION_DENIED,
+    ErrorKind.RESOURCE_EXHAUSTED: grpc.StatusCode.RESOURCE_EXHAUSTED,
+}
+
+ENCODING_OF_NAME = {
+    "raw": tensor_pb2.ENCODING_RAW,
+    "fp16": tensor_pb2.ENCODING_FP16,
+    "int8": tensor_pb2.ENCODING_INT8_AFFINE,
+    "topk": tensor_pb2.ENCODING_TOPK_SPARSE,
+}
+UPDATE_KIND_OF_NAME = {
+    "delta": tensor_pb2.UPDATE_KIND_DELTA,
+    "full": tensor_pb2.UPDATE_KIND_FULL,
+}
+TASK_KIND_OF_NAME = {"fit": federation_pb2.TASK_KIND_FIT, "evaluate": federation_pb2.TASK_KIND_EVALUATE}
+
+
+@dataclass(frozen=True)
+class MalformedRequest:
+    """Stands in for a request message whose bytes did not parse."""
+
+    message_type: str
+    detail: str
+
+
+def _tolerant(deserializer: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] | None:
+    if deserializer is None:
+        return None
+    message_type = getattr(deserializer, "__self__", None)
+    type_name = message_type.__name__ if isinstance(message_type, type) else "request"
+
+    def deserialize(data: bytes) -> Any:
+        try:
+            return deserializer(data)
+        except DecodeError as error:
+            return MalformedRequest(type_name, str(error))
+
+    return deserialize
+
+
+class MalformedRequestInterceptor(grpc.ServerInterceptor):
+    """Let handlers see unparsable requests as ``MalformedRequest`` instead of failing inside gRPC."""
+
+    def intercept_service(self, continuation: Callable, handler_call_details: grpc.HandlerCallDetails) -> Any:
+        handler = continuation(handler_call_details)
+        if handler is None:
+            return None
+        return handler._replace(request_deserializer=_tolerant(handler.request_deserializer))
+
+
+def _check_parsed(request: Any) -> None:
+    if isinstance(request, MalformedRequest):
+        raise RequestRejected(
+            ErrorKind.INVALID_ARGUMENT, "malformed_message", f"request bytes are not a valid {request.message_type} message"
+        )
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _rpc(method: F) -> F:
+    """Map RequestRejected to a gRPC status with its message, counting it by method and reason."""
+
+    @functools.wraps(method)
+    def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Any:
+        try:
+            _check_parsed(request)
+            return method(self, request, context)
+        except RequestRejected as error:
+            self._telemetry.requests_rejected.labels(method=method.__name__, reason=error.reason).inc()
+            context.abort(STATUS_OF_KIND[error.kind], error.message)
+
+    return handler  # type: ignore[return-value]
+
+
+def _streaming_rpc(method: F) -> F:
+    """``_rpc`` for handlers that yield their responses."""
+
+    @functools.wraps(method)
+    def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+        try:
+            _check_parsed(request)
+            yield from method(self, request, context)
+        except RequestRejected as error:
+            self._telemetry.requests_rejected.labels(method=method.__name__, reason=error.reason).inc()
+            context.abort(STATUS_OF_KIND[error.kind], error.message)
+
+    return handler  # type: ignore[return-value]
+
+
+def assemble_upload(
+    chunks: Iterable[federation_pb2.UpdateChunk | MalformedRequest], *, max_chunk_bytes: int, max_update_bytes: int
+) -> tuple[federation_pb2.UpdateHeader, bytes]:
+    """Reassemble a header chunk followed by data chunks, enforcing the size limits."""
+    iterator = iter(chunks)
+    first = next(iterator, None)
+    if first is None:
+        raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "empty_upload", "upload stream had no chunk")
+    _check_parsed(first)
+    if first.WhichOneof("payload") != "header":
+        raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "missing_header", "the first upload chunk must be the header")
+    header = first.header
+    if not 0 < header.total_bytes <= max_update_bytes:
+        raise RequestRejected(
+            ErrorKind.RESOURCE_EXHAUSTED,
+            "oversized_update",
+            f"update of {header.total_bytes} bytes is outside 1..{max_update_bytes} bytes",
+        )
+    parts: list[bytes] = []
+    received = 0
+    for chunk in iterator:
+        _check_parsed(chunk)
+        if chunk.WhichOneof("payload") != "data":
+            raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "repeated_header", "only the first upload chunk may be a header")
+        if len(chunk.data) > max_chunk_bytes:
+            raise RequestRejected(
+                ErrorKind.RESOURCE_EXHAUSTED,
+                "oversized_chunk",
+                f"upload chunk of {len(chunk.data)} bytes exceeds the {max_chunk_bytes}-byte limit",
+            )
+        received += len(chunk.data)
+        if received > header.total_bytes:
+            raise RequestRejected(
+                ErrorKind.INVALID_ARGUMENT, "size_mismatch", f"upload exceeds its announced {header.total_bytes} bytes"
+            )
+        parts.append(chunk.data)
+    if received != header.total_bytes:
+        raise RequestRejected(
+            ErrorKind.INVALID_ARGUMENT, "size_mismatch", f"upload ended at {received} of {header.total_bytes} announced bytes"
+        )
+    return header, b"".join(parts)
+
+
+def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundConfig:
+    return federation_pb2.RoundConfig(
+        proximal_mu=settings.proximal_mu,
+        local_epochs=settings.local_epochs,
+        batch_size=settings.batch_size,
+        learning_rate=settings.learning_rate,
+        update_encoding=ENCODING_OF_NAME[settings.update_encoding],
+        topk_fraction=settings.topk_fraction,
+        update_kind=UPDATE_KIND_OF_NAME[settings.update_kind],
+    )
+
+
+class FederationServicer(federation_pb2_grpc.FederationServicer):
+    """The ``fedvru.v1.Federation`` service on top of a FederationService."""
+
+    def __init__(self, service: FederationService, telemetry: ServerTelemetry) -> None:
+        self._service = service
+        self._telemetry = telemetry
+
+    @_rpc
+    def Register(self, request: federation_pb2.RegisterRequest, context: grpc.ServicerContext) -> federation_pb2.RegisterResponse:
+        client_id = self._service.register(
+            Registration(
+                client_id=request.client_id,
+                num_train_examples=request.num_train_examples,
+                num_test_examples=request.num_test_examples,
+                domain=request.domain,
+                encodings=tuple(request.supported_encodings),
+            )
+        )
+        interval_ms = int(self._service.config.heartbeat_interval_s * 1000)
+        return federation_pb2.RegisterResponse(client_id=client_id, heartbeat_interval_ms=interval_ms)
+
+    @_rpc
+    def Heartbeat(self, request: federation_pb2.HeartbeatRequest, context: grpc.ServicerContext) -> federation_pb2.HeartbeatResponse:
+        self._service.heartbeat(request.client_id)
+        return federation_pb2.HeartbeatResponse()
+
+    @_rpc
+    def Leave(self, request: federation_pb2.LeaveRequest, context: grpc.ServicerContext) -> federation_pb2.LeaveResponse:
+        self._service.leave(request.client_id)
+        return federation_pb2.LeaveResponse()
+
+    @_rpc
+    def PullTask(self, request: federation_pb2.PullTaskRequest, context: grpc.ServicerContext) -> federation_pb2.PullTaskResponse:
+        result = self._service.pull_task(request.client_id, request.max_wait_ms / 1000.0, context.is_active)
+        response = federation_pb2.PullTaskResponse(
+            retry_after_ms=int(result.retry_after_s * 1000), federation_finished=result.finished
+        )
+        if result.offer is not None:
+            offer = result.offer
+            response.task.CopyFrom(
+                federation_pb2.Task(
+                    task_id=offer.task.task_id,
+                    kind=TASK_KIND_OF_NAME[offer.task.kind],
+                    round=offer.task.round,
+                    model_version=offer.task.model_version,
+                    model_sha256=offer.model_sha256,
+                    config=round_config_message(offer.settings),
+                    deadline_in_ms=int(offer.deadline_in_s * 1000),
+                )
+            )
+        return response
+
+    @_streaming_rpc
+    def DownloadModel(
+        self, request: federation_pb2.DownloadModelRequest, context: grpc.ServicerContext
+    ) -> Iterator[federation_pb2.ModelChunk]:
+        payload = self._service.model_payload(request.client_id, request.version)
+        offset = 0
+        for part in split_bytes(payload, self._service.config.chunk_bytes):
+            yield federation_pb2.ModelChunk(version=request.version, offset=offset, total_bytes=len(payload), data=part)
+            offset += len(part)
+
+    @_rpc
+    def UploadUpdate(
+        self, request_iterator: Iterator[federation_pb2.UpdateChunk], context: grpc.ServicerContext
+    ) -> federation_pb2.UploadResponse:
+        config = self._service.config
+        header, payload = assemble_upload(
+            request_iterator, max_chunk_bytes=config.max_chunk_bytes, max_update_bytes=config.max_update_bytes
+        )
+        self._service.submit_update(header.client_id, header.task_id, payload)
+        return federation_pb2.UploadResponse(accepted=True, detail=f"task {header.task_id} accepted")
+
+    @_rpc
+    def ReportEvaluation(
+        self, request: federation_pb2.EvaluationReport, context: grpc.ServicerContext
+    ) -> federation_pb2.EvaluationAck:
+        self._service.report_evaluation(
+            EvaluationReport(
+                client_id=request.client_id,
+                task_id=request.task_id,
+                round=request.round,
+                num_examples=request.num_examples,
+                ade_m=request.ade_m,
+                fde_m=request.fde_m,
+                loss=request.loss,
+            )
+        )
+        return federation_pb2.EvaluationAck()
