@@ -18,7 +18,7 @@ $(BIN)/.installed: pyproject.toml
 venv: $(BIN)/.installed
 
 simulate: venv
-	$(BIN)/fedvru simulate --clients 5 --rounds 10 --out $(SIM_OUT)
+	$(BIN)/fedvru simulate --clients 5 --rounds 10 --max-slowdown 3 --dropout 0.1 --round-timeout-s 10 --out $(SIM_OUT)
 
 test: venv
 	$(BIN)/pytest -q

@@ -34,6 +34,9 @@ def dataset_provider(config: ClientConfig) -> DatasetProvider:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(ClientConfig, args, CONFIG_SECTION)
     torch.set_num_threads(max(1, args.torch_threads))
+    # The first optimiser built in a process pays a one-off ~1 s import inside torch; pay it
+    # now rather than inside the first round's time budget.
+    torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
     stop = threading.Event()
     rng = random.Random()
     connection = FederationConnection(

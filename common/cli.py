@@ -15,6 +15,7 @@ COMMANDS = {
     "server": "fedvru.server.cli",
     "client": "fedvru.client.cli",
     "simulate": "fedvru.server.simulation",
+    "track": "fedvru.perception.mot",
 }
 
 

@@ -21,8 +21,8 @@ from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 
 TEST_FRACTION = 0.2
 TRAIN_FRACTION = 1.0 - TEST_FRACTION
-# At 60 s a client's train split holds 750-2450 agent-trajectories (means over seeds 0-9: plaza
-# 1110, crosswalk 1260, campus 1320, sidewalk 1990) and its test split 60-300: a local epoch of a
+# At 60 s a client's train split holds 740-2440 agent-trajectories (means over seeds 0-9: plaza
+# 1200, crosswalk 1260, campus 1320, sidewalk 1990) and its test split 75-300: a local epoch of a
 # small LSTM takes a couple of seconds on CPU.
 DEFAULT_DURATION_S = 60.0
 # The shortest scene whose test split still spans one window.

@@ -82,6 +82,13 @@ class TrajectoryModel(nn.Module):
         finally:
             self.train(was_training)
 
+    def sample(self, batch: TrajectoryBatch, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        """``(num_samples, A, PRED_LEN, 2)`` forecasts for best-of-K evaluation, drawn with ``generator``.
+
+        A deterministic forecaster repeats :meth:`predict`; probabilistic ones override this.
+        """
+        return self.predict(batch).expand(num_samples, -1, -1, -1)
+
 
 ModelT = TypeVar("ModelT", bound=type[TrajectoryModel])
 
@@ -190,3 +197,8 @@ class LstmEncoderDecoder(TrajectoryModel):
             predicted_displacements_m.append(displacement_m)
         last_observed_m = batch.observed_m[:, -1:]
         return last_observed_m + torch.stack(predicted_displacements_m, dim=1).cumsum(dim=1)
+
+
+# Registers the Social-LSTM family and the constant-velocity baseline; last, because that module
+# builds on the names above.
+from fedvru.common import social_lstm as _social_lstm  # noqa: E402,F401

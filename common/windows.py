@@ -25,6 +25,7 @@ class SceneWindow:
     start_frame: float
     agent_ids: np.ndarray  # (A,) int64
     positions_m: np.ndarray  # (A, SEQ_LEN, 2) float32, world metres
+    agent_labels: tuple[str, ...] | None = None  # (A,) class of each agent, when the source has one
 
     @property
     def num_agents(self) -> int:

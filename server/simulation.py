@@ -29,7 +29,8 @@ log = logging.getLogger(__name__)
 SERVER_READY_TIMEOUT_S = 120.0
 CLIENT_EXIT_TIMEOUT_S = 60.0
 TABLE_COLUMNS = (
-    ("round", "{:>5}"), ("selected", "{:>8}"), ("completed", "{:>9}"), ("late", "{:>4}"), ("train_loss", "{:>10}"),
+    ("round", "{:>5}"), ("selected", "{:>8}"), ("completed", "{:>9}"), ("stragglers", "{:>10}"), ("late", "{:>4}"),
+    ("train_loss", "{:>10}"),
     ("ade", "{:>6}"), ("fde", "{:>6}"), ("duration_s", "{:>10}"), ("bytes_up", "{:>10}"), ("bytes_down", "{:>10}"),
 )
 

@@ -10,10 +10,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import grpc
+import numpy as np
 import pytest
 import torch
 
 from fedvru.common.codec import decode_state, encode_state
+from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.app import RunningServer, start_server
 from fedvru.server.config import ServerConfig
@@ -34,6 +36,37 @@ TEST_SERVER_SETTINGS: dict[str, object] = {
     "max_long_poll_s": 2.0,
     "model_hparams_json": '{"hidden_dim": 16, "embedding_dim": 8}',
 }
+
+
+@pytest.fixture(autouse=True)
+def single_intra_op_thread() -> Iterator[None]:
+    """Tests must survive a busy 2-core machine, where competing OpenMP thread pools slow steps 100-fold."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def walker_windows(num_windows: int, seed: int, max_agents: int = 5, noise_m: float = 0.05) -> list[SceneWindow]:
+    """Windows of noisy constant-velocity walkers (0.5–2 m/s, any heading), 1..max_agents per window."""
+    rng = np.random.default_rng(seed)
+    times_s = np.arange(SEQ_LEN)[None, :, None] / FRAME_RATE_HZ
+    windows = []
+    for index in range(num_windows):
+        num_agents = int(rng.integers(1, max_agents + 1))
+        heading_rad = rng.uniform(0, 2 * np.pi, num_agents)
+        velocity_mps = rng.uniform(0.5, 2.0, (num_agents, 1)) * np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
+        start_m = rng.uniform(-20, 20, (num_agents, 1, 2))
+        positions_m = start_m + velocity_mps[:, None, :] * times_s + rng.normal(0, noise_m, (num_agents, SEQ_LEN, 2))
+        windows.append(
+            SceneWindow(
+                scene="walkers",
+                start_frame=float(index * 10),
+                agent_ids=np.arange(num_agents, dtype=np.int64),
+                positions_m=positions_m.astype(np.float32),
+            )
+        )
+    return windows
 
 
 def datasets_root() -> Path:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +24,8 @@ from fedvru.common.ethucy import load_ethucy_dir, write_ethucy_file
 from fedvru.common.synthetic import DOMAINS
 from fedvru.common.windows import SEQ_LEN, SceneWindow
 
-DATASETS_ROOT = Path(
-    os.environ.get("FEDVRU_DATASETS", Path(__file__).resolve().parent.parent.parent / "shared" / "datasets")
-)
+from conftest import datasets_root
+
 FRAME_STEP = 10
 
 
@@ -207,7 +205,7 @@ def test_missing_folder_no_files_and_empty_shard_raise(tmp_path: Path) -> None:
 
 
 def test_social_gan_folder_of_the_real_dataset() -> None:
-    scene_root = DATASETS_ROOT / "eth_ucy" / "zara1"
+    scene_root = datasets_root() / "eth_ucy" / "zara1"
     if not (scene_root / "test").is_dir():
         pytest.skip(
             f"ETH/UCY zara1 split not found at {scene_root} (set FEDVRU_DATASETS to the datasets root)"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -19,9 +18,8 @@ from fedvru.common.ethucy import (
 )
 from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
 
-DATASETS_ROOT = Path(
-    os.environ.get("FEDVRU_DATASETS", Path(__file__).resolve().parent.parent.parent / "shared" / "datasets")
-)
+from conftest import datasets_root
+
 # Constant-velocity ADE/FDE (m) over all agents of all windows of each scene's test files.
 CONSTANT_VELOCITY_ADE_FDE_M = {
     "eth": (1.08, 2.28),
@@ -234,7 +232,7 @@ def test_load_dir_missing_or_empty_folder_raises(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("scene", sorted(CONSTANT_VELOCITY_ADE_FDE_M))
 def test_constant_velocity_matches_published_figures(scene: str) -> None:
-    test_folder = DATASETS_ROOT / "eth_ucy" / scene / "test"
+    test_folder = datasets_root() / "eth_ucy" / scene / "test"
     if not test_folder.is_dir():
         pytest.skip(
             f"ETH/UCY test split not found at {test_folder} (set FEDVRU_DATASETS to the datasets root)"

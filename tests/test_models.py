@@ -17,29 +17,8 @@ from fedvru.common.models import (
     register_model,
 )
 from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import FRAME_RATE_HZ, OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
-
-
-def walker_windows(num_windows: int, seed: int, max_agents: int = 5, noise_m: float = 0.05) -> list[SceneWindow]:
-    """Windows of noisy constant-velocity walkers (0.5–2 m/s, any heading), 1..max_agents per window."""
-    rng = np.random.default_rng(seed)
-    times_s = np.arange(SEQ_LEN)[None, :, None] / FRAME_RATE_HZ
-    windows = []
-    for index in range(num_windows):
-        num_agents = int(rng.integers(1, max_agents + 1))
-        heading_rad = rng.uniform(0, 2 * np.pi, num_agents)
-        velocity_mps = rng.uniform(0.5, 2.0, (num_agents, 1)) * np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
-        start_m = rng.uniform(-20, 20, (num_agents, 1, 2))
-        positions_m = start_m + velocity_mps[:, None, :] * times_s + rng.normal(0, noise_m, (num_agents, SEQ_LEN, 2))
-        windows.append(
-            SceneWindow(
-                scene="walkers",
-                start_frame=float(index * 10),
-                agent_ids=np.arange(num_agents, dtype=np.int64),
-                positions_m=positions_m.astype(np.float32),
-            )
-        )
-    return windows
+from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
+from conftest import walker_windows
 
 
 def test_displacement_errors_match_hand_computation() -> None:

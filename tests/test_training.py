@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 import time
 
 import numpy as np
@@ -20,18 +19,9 @@ from fedvru.common.training import (
     snapshot_parameters,
     train_local,
 )
-from test_models import walker_windows
+from conftest import walker_windows
 
 WINDOWS = walker_windows(96, seed=0)
-
-
-@pytest.fixture(autouse=True)
-def single_intra_op_thread() -> Iterator[None]:
-    """Timing tests must survive a busy 2-core machine, where competing OpenMP pools slow steps 100-fold."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def fresh_model(seed: int = 0) -> TrajectoryModel:
