@@ -22,7 +22,7 @@ from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
 from fedvru.common.models import TrajectoryModel, build_model
-from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
+from fedvru.common.training import LocalTrainingConfig, compute_update, evaluate
 from fedvru.common.windows import SceneWindow
 from fedvru.proto import federation_pb2, tensor_pb2
 
@@ -164,9 +164,9 @@ class VehicleAgent:
     def _fit(self, task: federation_pb2.Task, global_model: GlobalModel, received_at: float) -> None:
         settings = task.config
         budget_s = task.deadline_in_ms / 1000.0 * self.config.time_budget_fraction - (time.monotonic() - received_at)
-        model = global_model.instantiate()
-        result = train_local(
-            model,
+        send_delta = settings.update_kind != tensor_pb2.UPDATE_KIND_FULL
+        local = compute_update(
+            global_model.instantiate(),
             self._train_windows,
             LocalTrainingConfig(
                 epochs=max(1, settings.local_epochs),
@@ -177,20 +177,19 @@ class VehicleAgent:
                 seed=self.config.train_seed * 100_003 + task.round,
                 slowdown=self.config.slowdown,
             ),
+            send_delta=send_delta,
         )
+        result = local.result
         if result.local_steps == 0:
             log.warning("round %d: the time budget of %.1f s allowed no training step; nothing sent", task.round, budget_s)
             self._finished_tasks.add(task.task_id)
             return
-        new_state = {name: tensor.detach() for name, tensor in model.state_dict().items()}
-        full = settings.update_kind == tensor_pb2.UPDATE_KIND_FULL
-        tensors = new_state if full else {name: new_state[name] - global_model.state[name] for name in new_state}
         update = tensor_pb2.ModelUpdate(
             round=task.round,
             task_id=task.task_id,
             base_model_version=task.model_version,
-            kind=tensor_pb2.UPDATE_KIND_FULL if full else tensor_pb2.UPDATE_KIND_DELTA,
-            tensors=encode_state(tensors, settings.update_encoding, topk_fraction=settings.topk_fraction or 0.01),
+            kind=tensor_pb2.UPDATE_KIND_DELTA if send_delta else tensor_pb2.UPDATE_KIND_FULL,
+            tensors=encode_state(local.tensors, settings.update_encoding, topk_fraction=settings.topk_fraction or 0.01),
             num_examples=result.num_examples,
             local_steps=result.local_steps,
             metrics={

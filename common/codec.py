@@ -42,6 +42,15 @@ _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _HASH_DOMAIN = b"fedvru.state_sha256.v1\0"
 
 
+# The short names settings and the CLI use for each wire encoding.
+ENCODING_BY_NAME: dict[str, int] = {
+    "raw": tensor_pb2.ENCODING_RAW,
+    "fp16": tensor_pb2.ENCODING_FP16,
+    "int8": tensor_pb2.ENCODING_INT8_AFFINE,
+    "topk": tensor_pb2.ENCODING_TOPK_SPARSE,
+}
+
+
 class CodecError(ValueError):
     """A tensor or message that cannot be encoded or decoded as asked."""
 

@@ -149,7 +149,7 @@ class SocialPooling(GridPooling):
     def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor) -> Tensor:
         target, neighbour = self.assign(pairs, positions_m)
         num_agents, hidden_dim = hidden.shape
-        pooled = hidden.new_zeros(num_agents * self.num_cells, hidden_dim).index_add(0, target, hidden[neighbour])
+        pooled = hidden.new_zeros(num_agents * self.num_cells, hidden_dim).index_add_(0, target, hidden[neighbour])
         return pooled.reshape(num_agents, self.num_cells * hidden_dim)
 
 

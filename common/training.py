@@ -205,3 +205,27 @@ def evaluate(
 def _chunks(indices: np.ndarray, size: int) -> Iterator[np.ndarray]:
     for start in range(0, len(indices), size):
         yield indices[start : start + size]
+
+
+@dataclass(frozen=True)
+class LocalUpdate:
+    """A vehicle's contribution to a round: the new weights or their change, and how they came about."""
+
+    tensors: dict[str, Tensor]
+    is_delta: bool
+    result: LocalTrainingResult
+
+
+def compute_update(
+    model: TrajectoryModel, windows: Sequence[SceneWindow], config: LocalTrainingConfig, *, send_delta: bool = True
+) -> LocalUpdate:
+    """Train from the model's current (global) weights and return the delta (or the full weights).
+
+    The one function behind both the gRPC client and the in-process federation, so both
+    send exactly the same thing for the same inputs.
+    """
+    base = {name: tensor.detach().clone() for name, tensor in model.state_dict().items()}
+    result = train_local(model, windows, config)
+    new = {name: tensor.detach() for name, tensor in model.state_dict().items()}
+    tensors = {name: new[name] - base[name] for name in new} if send_delta else new
+    return LocalUpdate(tensors=tensors, is_delta=send_delta, result=result)

@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 import grpc
 from google.protobuf.message import DecodeError
 
-from fedvru.common.codec import split_bytes
+from fedvru.common.codec import ENCODING_BY_NAME, split_bytes
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.errors import ErrorKind, RequestRejected
 from fedvru.server.service import EvaluationReport, FederationService, Registration
@@ -31,12 +31,6 @@ STATUS_OF_KIND = {
     ErrorKind.RESOURCE_EXHAUSTED: grpc.StatusCode.RESOURCE_EXHAUSTED,
 }
 
-ENCODING_OF_NAME = {
-    "raw": tensor_pb2.ENCODING_RAW,
-    "fp16": tensor_pb2.ENCODING_FP16,
-    "int8": tensor_pb2.ENCODING_INT8_AFFINE,
-    "topk": tensor_pb2.ENCODING_TOPK_SPARSE,
-}
 UPDATE_KIND_OF_NAME = {
     "delta": tensor_pb2.UPDATE_KIND_DELTA,
     "full": tensor_pb2.UPDATE_KIND_FULL,
@@ -166,7 +160,7 @@ def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundCon
         local_epochs=settings.local_epochs,
         batch_size=settings.batch_size,
         learning_rate=settings.learning_rate,
-        update_encoding=ENCODING_OF_NAME[settings.update_encoding],
+        update_encoding=ENCODING_BY_NAME[settings.update_encoding],
         topk_fraction=settings.topk_fraction,
         update_kind=UPDATE_KIND_OF_NAME[settings.update_kind],
     )
