@@ -75,7 +75,7 @@ def _check_shard(index: int, num_clients: int) -> None:
         raise ValueError(f"shard index must satisfy 0 <= index < num_clients, got {index} of {num_clients}")
 
 
-def _nonempty(windows: list[SceneWindow], split: str, source: str) -> list[SceneWindow]:
+def require_windows(windows: list[SceneWindow], split: str, source: str) -> list[SceneWindow]:
     if not windows:
         raise EmptyShardError(
             f"{source} yields no {split} window: no agent is present at {SEQ_LEN} consecutive frames"
@@ -106,7 +106,7 @@ class SyntheticCrowdProvider:
         scene = f"{self._domain}-seed{self.seed}"
         train, test = split_by_time(simulate_crowd(self._domain, self.duration_s, self.seed), scene)
         source = f"synthetic {self._domain} scene of {self.duration_s:g} s (seed {self.seed})"
-        return _nonempty(train, "train", source), _nonempty(test, "test", source)
+        return require_windows(train, "train", source), require_windows(test, "test", source)
 
     def train_windows(self) -> list[SceneWindow]:
         return self._splits[0]
@@ -171,7 +171,7 @@ class EthUcyFilesProvider:
             test = [window for _, part_test in parts for window in part_test]
         else:
             train, test = _windows_of(self._parts), _windows_of(self._test_parts)
-        return _nonempty(train, "train", self._source), _nonempty(test, "test", self._source)
+        return require_windows(train, "train", self._source), require_windows(test, "test", self._source)
 
     def train_windows(self) -> list[SceneWindow]:
         return self._splits[0]

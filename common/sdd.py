@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from fedvru.common.datasets import _nonempty, split_by_time
+from fedvru.common.datasets import require_windows, split_by_time
 from fedvru.common.ethucy import windows_from_rows
 from fedvru.common.windows import SceneWindow
 
@@ -188,8 +188,8 @@ class SddProvider:
         train, test = split_by_time(tracks.rows, sdd_scene_name(self._scene, self._video))
         source = f"SDD {self._scene}/{self._video}"
         return (
-            _nonempty(label_windows(train, tracks.labels_by_id), "train", source),
-            _nonempty(label_windows(test, tracks.labels_by_id), "test", source),
+            require_windows(label_windows(train, tracks.labels_by_id), "train", source),
+            require_windows(label_windows(test, tracks.labels_by_id), "test", source),
         )
 
     def train_windows(self) -> list[SceneWindow]:
