@@ -7,10 +7,10 @@ the clients' own computation is the federation machinery itself.
 Setup. One real server runs in this process (``start_server`` on 127.0.0.1, torch on one
 thread). N client processes (multiprocessing ``spawn``, one torch thread each) speak the real
 protocol through ``FederationConnection``: register, long-poll for a task, download and decode
-the global model as a vehicle does (``decode_model_payload``, which checks its SHA-256; a model
-version already held is not downloaded again), draw a seeded Gaussian delta of the model's
-shapes instead of training, encode it with the round's encoding, upload it and wait for the
-acknowledgement. Every round takes all N clients (min_available = min_fit = min_fit_results = N,
+the global model as a vehicle does (``decode_model_payload``, which checks its SHA-256; a version
+already held is not downloaded again, though every round brings a new one), draw a seeded
+Gaussian delta of the model's shapes instead of training, encode it with the round's encoding,
+upload it and wait for the acknowledgement. Every round takes all N clients (min_available = min_fit = min_fit_results = N,
 fraction_fit 1, no evaluation, a deadline far out of reach). Each encoding gets a fresh server;
 its first ``--warmup`` rounds are not measured.
 
@@ -75,14 +75,13 @@ import torch
 
 from fedvru.client.agent import GlobalModel, decode_model_payload
 from fedvru.client.connection import Backoff, FederationConnection
-from fedvru.common.codec import encode_state
+from fedvru.common.codec import ENCODING_BY_NAME, encode_state
 from fedvru.common.models import build_model
 from fedvru.proto import federation_pb2, tensor_pb2
 from fedvru.server.app import start_server
 from fedvru.server.config import EncodingName, ServerConfig
 from fedvru.server.service import FederationService
 from fedvru.server.store import PHASE_DONE, StateStore
-from fedvru.server.transport import ENCODING_OF_NAME
 
 ENCODINGS: tuple[str, ...] = get_args(EncodingName)
 MODEL = "lstm-ed"
@@ -96,6 +95,21 @@ CHUNK_BYTES = 1 << 20
 ROUND_TIMEOUT_S = 3600.0
 ENCODING_TIMEOUT_S = 900.0
 WORKER_EXIT_TIMEOUT_S = 30.0
+DEFINITIONS = {
+    "overhead_a": "round - slowest client's compute  [the headline]",
+    "overhead_b": "round - slowest client's end_to_end",
+    "round": "open of round r -> open of round r+1 as the server records them (fit + close)",
+    "fit": "history() duration_s: open until the driver decides to close",
+    "close": "round - fit: aggregate, commit and reload the new model",
+    "compute": "a client's decode + delta + encode/serialize, wall time (compute_cpu: its thread's CPU time)",
+    "end_to_end": "a client's task received -> upload acknowledged",
+    "last_dispatch": "open -> the last client received its task",
+    "last_ack_to_close": "the last acknowledgement reached its client -> the driver closed (< 0: closed first)",
+    "clients_cpu": "CPU time of the client processes from task receipt to ack, summed over the round's clients",
+    "server_cpu": "CPU time of the server process over the whole federation, divided by its rounds",
+    "server_phases": "wall time inside wrapped server methods, summed per round",
+}
+HEADER_DEFINITIONS = ("overhead_a", "overhead_b", "round", "compute", "end_to_end")
 GOAL_OVERHEAD_MS = 100.0
 GOAL_INT8_RATIO = 0.26
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
@@ -188,7 +202,7 @@ def run_client(job: ClientJob) -> list[TaskTiming]:
                 client_id=f"bench-{job.index:03d}",
                 num_train_examples=EXAMPLES_PER_CLIENT,
                 domain="benchmark",
-                supported_encodings=list(ENCODING_OF_NAME.values()),
+                supported_encodings=list(ENCODING_BY_NAME.values()),
             )
         ).client_id
         generator = torch.Generator().manual_seed(job.seed)
@@ -263,10 +277,13 @@ class ClientPool:
         return timings
 
     def close(self) -> None:
+        """Ask every client process to exit; terminate those still running after a shared deadline
+        (after a failure, the others may be stuck retrying against a stopped server)."""
         for jobs in self._jobs:
             jobs.put(None)
+        deadline = time.monotonic() + WORKER_EXIT_TIMEOUT_S
         for process in self._processes:
-            process.join(WORKER_EXIT_TIMEOUT_S)
+            process.join(max(0.0, deadline - time.monotonic()))
             if process.is_alive():
                 process.terminate()
                 process.join()
@@ -286,7 +303,10 @@ def client_pool(clients: int) -> Iterator[ClientPool]:
 
 @dataclass
 class PhaseRecorder:
-    """Start time and duration of every call of the wrapped server methods, by phase name."""
+    """Start time and duration of every call of the wrapped server methods, by phase name.
+
+    gRPC worker threads record concurrently; ``list.append`` is atomic, so no lock is needed.
+    """
 
     events: list[tuple[str, float, float]] = field(default_factory=list)
 
@@ -320,7 +340,10 @@ PHASE_NAMES = tuple(phase for _, _, phase in SERVER_PHASES)
 
 
 def instrument(service: FederationService) -> PhaseRecorder:
-    """Time the server's phases on its live objects; private names on purpose (no server change)."""
+    """Time the server's phases on its live objects; private names on purpose (no server change).
+
+    Called before any client connects, so no call of a round is missed.
+    """
     owners = {"service": service, "store": service._store, "strategy": service._strategy}
     recorder = PhaseRecorder()
     for owner, method, phase in SERVER_PHASES:
@@ -336,7 +359,7 @@ def server_config(plan: Plan, encoding: str, state_dir: Path) -> ServerConfig:
         num_rounds=plan.total_rounds,
         model=MODEL,
         model_hparams_json=json.dumps(plan.hparams, sort_keys=True),
-        update_encoding=encoding,  # type: ignore[arg-type]  # validated against ENCODINGS
+        update_encoding=encoding,  # validated against ENCODINGS by parse_plan
         min_available_clients=plan.clients,
         fraction_fit=1.0,
         min_fit_clients=plan.clients,
@@ -500,21 +523,21 @@ def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    widths = [max(len(cell) for cell in column) for column in zip(header, *rows)]
-    return "\n".join("  ".join(cell.rjust(width) for cell, width in zip(line, widths)) for line in (header, *rows))
+    widths = [max(len(cell) for cell in column) for column in zip(header, *rows, strict=True)]
+    return "\n".join("  ".join(cell.rjust(width) for cell, width in zip(line, widths, strict=True)) for line in (header, *rows))
 
 
-def print_report(plan: Plan, results: list[dict[str, Any]], summary: dict[str, Any], out_file: Path) -> None:
+def print_report(plan: Plan, results: list[dict[str, Any]], goal: dict[str, Any], out_file: Path) -> None:
     def pair(value: dict[str, float]) -> str:
         return f"{value['median']:.1f} / {value['p90']:.1f}"
 
     print(
         f"{plan.clients} clients, {MODEL} {json.dumps(plan.hparams)} = {results[0]['params']:,} parameters, "
-        f"{plan.rounds} measured rounds after {plan.warmup} warm-up; medians (p90) over rounds\n"
-        "overhead (a) = round time - slowest client's compute (decode + delta + encode)   [headline]\n"
-        "overhead (b) = round time - slowest client's task-received-to-upload-acked time\n"
-        "round time   = open of round r -> open of round r+1 (fit phase + close: aggregate, commit, reload)\n"
+        f"{plan.rounds} measured rounds after {plan.warmup} warm-up; median / p90 over rounds"
     )
+    for name in HEADER_DEFINITIONS:
+        print(f"  {name:<10} = {DEFINITIONS[name]}")
+    print()
     print(
         _table(
             ("encoding", "params", "overhead(a) ms", "overhead(b) ms", "round ms", "fit ms", "close ms",
@@ -547,7 +570,6 @@ def print_report(plan: Plan, results: list[dict[str, Any]], summary: dict[str, A
             ],
         )
     )
-    goal = summary["goals"]
     met = ", ".join(f"{name} {'yes' if ok else 'NO'}" for name, ok in goal["overhead_met"].items())
     print(f"\ngoal overhead (a) < {GOAL_OVERHEAD_MS:.0f} ms: {met}")
     if goal["int8_ratio"] is not None:
@@ -606,21 +628,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             run = run_encoding(plan, encoding, pool)
             results.append(summarize(plan, encoding, params, run))
     add_ratios(results)
+    goal = goals(results)
     summary = {
         "benchmark": "round_overhead",
         "command": shlex.join([sys.executable, *sys.argv]),
-        "definitions": {
-            "round": "open of round r to open of round r+1 as the server records them (fit phase + close)",
-            "fit": "history() duration_s: open until the driver decides to close",
-            "close": "round - fit: aggregate, commit and reload the new model",
-            "compute": "a client's decode + delta + encode/serialize (wall); compute_cpu is its thread CPU time",
-            "end_to_end": "a client's task received -> upload acknowledged",
-            "clients_cpu": "CPU time of the client processes from task receipt to ack, summed over the round's clients",
-            "server_cpu": "CPU time of the server process over the whole federation, divided by its rounds",
-            "server_phases": "wall time inside wrapped server methods, summed per round",
-            "overhead_a": "round - slowest client's compute (headline)",
-            "overhead_b": "round - slowest client's end_to_end",
-        },
+        "definitions": DEFINITIONS,
         "config": {
             "clients": plan.clients,
             "rounds": plan.rounds,
@@ -633,13 +645,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         },
         "machine": machine,
         "wall_s": time.perf_counter() - started,
+        "goals": goal,
         "results": results,
     }
-    summary["goals"] = goals(results)
     out_dir.mkdir(parents=True, exist_ok=True)
     out_file = out_dir / RESULT_FILE
     out_file.write_text(json.dumps(summary, indent=2) + "\n")
-    print_report(plan, results, summary, out_file)
+    print_report(plan, results, goal, out_file)
     return 0
 
 

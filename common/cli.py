@@ -15,6 +15,7 @@ COMMANDS = {
     "server": "fedvru.server.cli",
     "client": "fedvru.client.cli",
     "simulate": "fedvru.server.simulation",
+    "benchmark": "fedvru.server.trajectory_benchmark",
     "track": "fedvru.perception.mot",
 }
 

@@ -15,7 +15,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from google.protobuf.message import DecodeError
@@ -49,15 +49,6 @@ KIND_EVALUATE = "evaluate"
 # long so that clients can reconnect and upload what they finished.
 RESUME_GRACE_S = 5.0
 _LONG_POLL_SLICE_S = 0.5
-
-
-@dataclass(frozen=True)
-class Registration:
-    client_id: str
-    num_train_examples: int
-    num_test_examples: int
-    domain: str
-    encodings: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -112,6 +103,14 @@ class _OpenPhase:
 
 def _reject(kind: ErrorKind, reason: str, message: str) -> RequestRejected:
     return RequestRejected(kind, reason, message)
+
+
+def _check_example_count(claimed: int, registered: int) -> None:
+    """A client may not weigh more than the examples it registered with."""
+    if not 0 < claimed <= registered:
+        raise _reject(
+            ErrorKind.INVALID_ARGUMENT, "bad_num_examples", f"num_examples {claimed} is outside 1..{registered} (registered)"
+        )
 
 
 def validate_update_tensors(
@@ -199,7 +198,8 @@ class FederationService:
 
     # -- client lifecycle -------------------------------------------------------------
 
-    def register(self, registration: Registration) -> str:
+    def register(self, registration: ClientRecord) -> str:
+        """Admit a client (an empty id gets a fresh one); returns its id."""
         client_id = registration.client_id or uuid.uuid4().hex
         if not CLIENT_ID_PATTERN.fullmatch(client_id):
             raise _reject(
@@ -210,13 +210,7 @@ class FederationService:
         known_encodings = set(tensor_pb2.Encoding.values()) - {tensor_pb2.ENCODING_UNSPECIFIED}
         if not set(registration.encodings) <= known_encodings:
             raise _reject(ErrorKind.INVALID_ARGUMENT, "bad_encoding", f"unknown encoding(s) {sorted(registration.encodings)}")
-        record = ClientRecord(
-            client_id,
-            registration.num_train_examples,
-            registration.num_test_examples,
-            registration.domain[:64],
-            tuple(registration.encodings),
-        )
+        record = replace(registration, client_id=client_id, domain=registration.domain[:64])
         self._store.save_client(record)
         with self._cond:
             self._clients[client_id] = record
@@ -358,12 +352,7 @@ class FederationService:
                     "stale_base",
                     f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
                 )
-            if not 0 < update.num_examples <= client.num_train_examples:
-                raise _reject(
-                    ErrorKind.INVALID_ARGUMENT,
-                    "bad_num_examples",
-                    f"num_examples {update.num_examples} is outside 1..{client.num_train_examples} (registered)",
-                )
+            _check_example_count(update.num_examples, client.num_train_examples)
             with self._cond:
                 self._check_still_open(task, self._store.is_accepted)
                 base_state = self._global_state
@@ -414,12 +403,7 @@ class FederationService:
             values = (report.ade_m, report.fde_m, report.loss)
             if not all(math.isfinite(v) for v in values) or report.ade_m < 0 or report.fde_m < 0:
                 raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", f"evaluation values {values} must be finite, ADE/FDE >= 0")
-            if not 0 < report.num_examples <= client.num_test_examples:
-                raise _reject(
-                    ErrorKind.INVALID_ARGUMENT,
-                    "bad_num_examples",
-                    f"num_examples {report.num_examples} is outside 1..{client.num_test_examples} (registered)",
-                )
+            _check_example_count(report.num_examples, client.num_test_examples)
             with self._cond:
                 self._check_still_open(task, self._store.is_evaluated)
                 record = EvaluationRecord(task.task_id, report.client_id, report.num_examples, report.ade_m, report.fde_m, report.loss)

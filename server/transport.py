@@ -18,7 +18,8 @@ from google.protobuf.message import DecodeError
 from fedvru.common.codec import ENCODING_BY_NAME, split_bytes
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.errors import ErrorKind, RequestRejected
-from fedvru.server.service import EvaluationReport, FederationService, Registration
+from fedvru.server.service import EvaluationReport, FederationService
+from fedvru.server.store import ClientRecord
 from fedvru.server.strategy import ClientFitSettings
 from fedvru.server.telemetry import ServerTelemetry
 
@@ -176,7 +177,7 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
     @_rpc
     def Register(self, request: federation_pb2.RegisterRequest, context: grpc.ServicerContext) -> federation_pb2.RegisterResponse:
         client_id = self._service.register(
-            Registration(
+            ClientRecord(
                 client_id=request.client_id,
                 num_train_examples=request.num_train_examples,
                 num_test_examples=request.num_test_examples,

@@ -73,6 +73,10 @@ def datasets_root() -> Path:
     return Path(os.environ.get("FEDVRU_DATASETS", REPO_ROOT.parent / "shared" / "datasets"))
 
 
+def models_root() -> Path:
+    return Path(os.environ.get("FEDVRU_MODELS", REPO_ROOT.parent / "shared" / "models"))
+
+
 @pytest.fixture
 def make_server(tmp_path: Path) -> Iterator[Callable[..., RunningServer]]:
     """Start in-process servers (state in tmp_path/state unless given); all stopped afterwards."""

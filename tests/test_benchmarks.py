@@ -1,0 +1,34 @@
+"""Benchmark scripts run end to end in their quick mode: they must keep working, not be fast here."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO_ROOT
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.timeout(120)
+def test_round_overhead_quick(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "benchmarks" / "round_overhead.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=110, cwd=REPO_ROOT,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((tmp_path / "round_overhead.json").read_text())
+    by_encoding = {entry["encoding"]: entry for entry in report["results"]}
+    assert set(by_encoding) == {"raw", "fp16", "int8", "topk"}
+    assert by_encoding["int8"]["bytes_up_per_round"] <= 0.26 * by_encoding["raw"]["bytes_up_per_round"]
+    for entry in by_encoding.values():
+        assert entry["rounds_measured"] == 2
+        assert entry["bytes_up_per_round"] > 0 and entry["bytes_down_per_round"] > 0
+        for timing in ("round_ms", "fit_ms", "compute_max_ms", "end_to_end_max_ms"):
+            assert entry[timing]["median"] > 0, timing
+    assert report["machine"]["cpu_count"] >= 1 and report["command"]
+    assert "overhead_a" in result.stdout

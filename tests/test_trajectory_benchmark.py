@@ -1,0 +1,34 @@
+"""The leave-one-scene-out benchmark harness on the real ETH/UCY files (quick mode)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fedvru.common.cli import main
+from conftest import datasets_root
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_quick_benchmark_writes_tables_curves_and_plots(tmp_path: Path) -> None:
+    data = datasets_root() / "eth_ucy"
+    if not (data / "zara1" / "train").is_dir():
+        pytest.skip(f"ETH/UCY data not found under {data} (set FEDVRU_DATASETS)")
+    out = tmp_path / "bench"
+    code = main(["benchmark", "trajectories", "--data", str(data), "--out", str(out), "--quick", "--scenes", "zara1",
+                 "--methods", "cv,slstm-central,slstm-fedprox", "--threads", "1"])
+    assert code == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results) == {"cv", "slstm-central", "slstm-fedprox"}
+    assert results["cv"]["zara1"]["ade"] == pytest.approx(0.43, abs=0.01)  # the known constant-velocity figure
+    assert results["cv"]["avg"] == results["cv"]["zara1"]
+    best = json.loads((out / "results_best_of_20.json").read_text())
+    assert set(best) == {"slstm-central", "slstm-fedprox"}
+    curves = json.loads((out / "curves.json").read_text())
+    assert [h["round"] for h in curves["slstm-fedprox"]["zara1"]] == [1, 2]
+    assert "| ZARA1 |" in (out / "results.md").read_text()
+    assert (out / "plots" / "samples_zara1.png").stat().st_size > 10_000
+    assert (out / "plots" / "federated_curves.png").stat().st_size > 10_000
