@@ -112,7 +112,7 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
-def _all_finite(tensor: torch.Tensor) -> bool:
+def all_finite(tensor: torch.Tensor) -> bool:
     """No NaN or infinity, via one NaN-propagating sum: 0·x is NaN exactly where x is not finite.
 
     Several times faster than ``isfinite(x).all()``, which materialises a bool tensor.
@@ -123,7 +123,7 @@ def _all_finite(tensor: torch.Tensor) -> bool:
 def _narrow(name: str, spec: _DTypeSpec, values: torch.Tensor) -> bytes:
     """Finite values cast to a narrower float type as wire bytes, refusing overflow to infinity."""
     narrowed = values.to(spec.torch_dtype)
-    if not _all_finite(narrowed):
+    if not all_finite(narrowed):
         raise _error(name, f"a value exceeds the {spec.torch_dtype} range; use ENCODING_RAW")
     return _raw_array(spec, narrowed).tobytes()
 
@@ -262,7 +262,7 @@ def encode_tensor(
     spec = _spec_of(name, tensor)
     codec = _codec_for(name, encoding, spec)
     tensor = _cpu(tensor)
-    if codec.lossy and not _all_finite(tensor):
+    if codec.lossy and not all_finite(tensor):
         raise _error(name, f"{_encoding_name(encoding)} needs finite values; use ENCODING_RAW")
     msg = tensor_pb2.Tensor(name=name, dtype=spec.proto, shape=tensor.shape, encoding=encoding)
     codec.encode(msg, spec, tensor, topk_fraction)
@@ -296,7 +296,7 @@ def decode_tensor(msg: tensor_pb2.Tensor, *, require_finite: bool = True) -> tor
         raise _error(msg.name, f"{', '.join(stray)} set, which {_encoding_name(msg.encoding)} does not use")
     shape, numel = _shape_of(msg)
     tensor = codec.decode(msg, spec, shape, numel)
-    if require_finite and spec.floating and not _all_finite(tensor):
+    if require_finite and spec.floating and not all_finite(tensor):
         raise _error(msg.name, "decoded values include NaN or infinity")
     return tensor
 

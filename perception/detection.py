@@ -51,6 +51,9 @@ LETTERBOX_PAD_VALUE = 114  # Ultralytics' grey
 YOLO11_STRIDES = (8, 16, 32)
 YOLO11_INPUT_SIZE_PX = 640
 MAX_NMS_CANDIDATES = 30000  # Ultralytics' cap on boxes entering NMS
+# NMS IoU defaults of each model's own tooling: Ultralytics 0.7, Darknet 0.45. At 0.7 YOLO-Fastest's
+# two heads leave ~1.7 duplicate boxes per PETS09 frame (pairs at IoU 0.5–0.7 on one walker).
+DEFAULT_NMS_IOU_THRESHOLDS: dict[str, float] = {"onnx": 0.7, "darknet": 0.45, "hog": 0.45}
 
 # HOG window 64×128 with ~16 px of margin around the person on each side (Dalal & Triggs 2005).
 HOG_MARGIN_X_FRAC = 16 / 64
@@ -115,7 +118,7 @@ class DetectorSpec:
     # (HOG, where it is the longer side the frame is resized to: upscale for people < ~100 px).
     input_size_px: int | None = None
     confidence_threshold: float = 0.4  # for HOG an SVM margin, any real number
-    nms_iou_threshold: float = 0.7  # Ultralytics' default; crowds of walkers overlap a lot
+    nms_iou_threshold: float | None = None  # None: DEFAULT_NMS_IOU_THRESHOLDS[kind]
     class_ids: tuple[int, ...] = VRU_CLASS_IDS
     backend: Backend = "opencv"  # ONNX only
     max_detections: int = 300
@@ -139,12 +142,18 @@ class DetectorSpec:
             )
         if self.kind != "hog" and not 0.0 <= self.confidence_threshold <= 1.0:
             raise ValueError(f"confidence_threshold must lie in [0, 1], got {self.confidence_threshold}")
-        if not 0.0 <= self.nms_iou_threshold <= 1.0:
+        if not 0.0 <= self.resolved_nms_iou_threshold <= 1.0:
             raise ValueError(f"nms_iou_threshold must lie in [0, 1], got {self.nms_iou_threshold}")
         if not self.class_ids:
             raise ValueError("class_ids must name at least one COCO class")
         if self.max_detections <= 0:
             raise ValueError(f"max_detections must be positive, got {self.max_detections}")
+
+    @property
+    def resolved_nms_iou_threshold(self) -> float:
+        if self.nms_iou_threshold is None:
+            return DEFAULT_NMS_IOU_THRESHOLDS[self.kind]
+        return self.nms_iou_threshold
 
 
 @dataclass(frozen=True)
@@ -237,7 +246,7 @@ def postprocess(
     boxes, scores, class_ids = boxes_input_xyxy[keep], scores[keep], class_ids[keep]
     sized = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     boxes, scores, class_ids = boxes[sized], scores[sized], class_ids[sized]
-    kept = nms(boxes, scores, class_ids, spec.nms_iou_threshold, spec.max_detections)
+    kept = nms(boxes, scores, class_ids, spec.resolved_nms_iou_threshold, spec.max_detections)
     frame_boxes = boxes_to_frame(boxes[kept], geometry)
     visible = (frame_boxes[:, 2] > frame_boxes[:, 0]) & (frame_boxes[:, 3] > frame_boxes[:, 1])
     return Detections(frame_boxes[visible], scores[kept][visible], class_ids[kept][visible])

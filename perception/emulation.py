@@ -105,8 +105,10 @@ def emulate_from_world(
 ) -> dict[int, EmulatedFrame]:
     """ETH/UCY-style rows (frame, agent_id, x_m, y_m, …) → emulated person detections per frame.
 
-    ``world_from_image`` is the image→world homography the data sets ship; frames are those of
-    the rows unless ``frame_ids`` lists them (so empty frames get their false positives too).
+    ``world_from_image`` is the image→world homography the data sets ship, applied to pixels
+    (u, v) = (column, row); frames are those of the rows unless ``frame_ids`` lists them (so
+    empty frames get their false positives too). Frame numbers are kept: SORT wants consecutive
+    frames, so renumber ETH/UCY's step-10 frames before tracking.
     """
     rows = np.asarray(rows, dtype=np.float64)
     if rows.ndim != 2 or rows.shape[1] < 4:

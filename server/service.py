@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import torch
 from google.protobuf.message import DecodeError
 
-from fedvru.common.codec import CodecError, decode_state
+from fedvru.common.codec import CodecError, all_finite, decode_state
 from fedvru.proto import tensor_pb2
 from fedvru.server.config import ServerConfig
 from fedvru.server.errors import ErrorKind, RequestRejected
@@ -33,6 +33,7 @@ from fedvru.server.store import (
     AcceptedUpdate,
     ClientRecord,
     EvaluationRecord,
+    ModelSnapshot,
     RoundRecord,
     StateStore,
     TaskRecord,
@@ -84,6 +85,7 @@ class _OpenPhase:
     record: RoundRecord
     tasks: dict[str, TaskRecord]
     done: set[str] = field(default_factory=set)
+    journaling: set[str] = field(default_factory=set)  # validated, being made durable
     accumulator: DeltaAccumulator | None = None
     loss_weighted_sum: float = 0.0
     loss_examples: int = 0
@@ -133,7 +135,7 @@ def validate_update_tensors(
             )
         if not tensor.is_floating_point():
             raise _reject(ErrorKind.INVALID_ARGUMENT, "wrong_dtype", f"tensor {name} has dtype {tensor.dtype}, not a float type")
-        if not bool(torch.isfinite(tensor).all()):
+        if not all_finite(tensor):
             raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", f"tensor {name} holds NaN or Inf values")
 
 
@@ -158,10 +160,7 @@ class FederationService:
         self._last_seen: dict[str, float] = {}
         self._told_finished: set[str] = set()
         snapshot = store.latest_model()
-        self._global_version = snapshot.version
-        self._global_sha256 = snapshot.sha256
-        self._global_state = snapshot.state
-        self._global_payload = store.model_file_bytes(snapshot.version)
+        self._install_model(snapshot, store.model_file_bytes(snapshot.version))
         strategy.load_state_dict(store.strategy_state(snapshot.version))
         self._completed_rounds = store.completed_rounds()
         self._open: _OpenPhase | None = None
@@ -321,7 +320,7 @@ class FederationService:
 
     def _check_still_open(self, task: TaskRecord, already_done: Callable[[str], bool]) -> None:
         """Refuse duplicates and late arrivals; call with the lock held."""
-        if already_done(task.task_id):
+        if already_done(task.task_id) or (self._open is not None and task.task_id in self._open.journaling):
             raise _reject(ErrorKind.ALREADY_EXISTS, "duplicate", f"task {task.task_id} already has an accepted result")
         if not self._is_open_task(task):
             self._telemetry.updates_late.inc()
@@ -353,6 +352,7 @@ class FederationService:
                     f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
                 )
             _check_example_count(update.num_examples, client.num_train_examples)
+            started = time.perf_counter()
             with self._cond:
                 self._check_still_open(task, self._store.is_accepted)
                 base_state = self._global_state
@@ -360,14 +360,25 @@ class FederationService:
             train_loss = update.metrics.get("train_loss")
             if train_loss is not None and not math.isfinite(train_loss):
                 raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", "metric train_loss is NaN or Inf")
+            accepted = AcceptedUpdate(task.task_id, client_id, int(update.num_examples), train_loss, len(payload))
             with self._cond:
                 self._check_still_open(task, self._store.is_accepted)
-                accepted = AcceptedUpdate(task.task_id, client_id, int(update.num_examples), train_loss, len(payload))
-                self._store.journal_update(task, accepted, delta)
-                assert self._open is not None
-                self._accumulate(self._open, accepted, delta)
+                phase = self._open
+                assert phase is not None
+                phase.journaling.add(task.task_id)  # the round now waits for this update before closing
+            try:
+                self._store.journal_update(task, accepted, payload)
+            except BaseException:
+                with self._cond:
+                    phase.journaling.discard(task.task_id)
+                    self._cond.notify_all()
+                raise
+            with self._cond:  # one critical section: the round cannot close between these two
+                phase.journaling.discard(task.task_id)
+                self._accumulate(phase, accepted, delta)
                 self._telemetry.updates_accepted.inc()
                 self._telemetry.bytes_up.inc(len(payload))
+                self._telemetry.update_seconds.observe(time.perf_counter() - started)
                 self._cond.notify_all()
         except RequestRejected as error:
             raise self._count_rejection(error, task) from None
@@ -490,10 +501,14 @@ class FederationService:
     def _close_phase(self) -> None:
         phase = self._open
         assert phase is not None
+        while phase.journaling:  # validated before the close: let them land (an fsync away)
+            self._cond.wait(0.05)
+        started = time.perf_counter()
         if phase.record.phase == PHASE_FIT:
             self._close_fit(phase)
         else:
             self._close_evaluation(phase)
+        self._telemetry.close_seconds.observe(time.perf_counter() - started)
         self._refresh_gauges()
         self._cond.notify_all()
 
@@ -529,10 +544,11 @@ class FederationService:
         assert phase.accumulator is not None
         new_state = self._strategy.aggregate(self._global_state, phase.accumulator)
         evaluate = self.config.eval_every > 0 and record.round % self.config.eval_every == 0
-        version = self._store.commit_round(
+        snapshot, payload = self._store.commit_round(
             record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
         )
-        self._install_model(version)
+        self._install_model(snapshot, payload)
+        version = snapshot.version
         self._telemetry.rounds_completed.inc()
         if stats["train_loss"] is not None:
             self._telemetry.train_loss.set(stats["train_loss"])
@@ -547,13 +563,11 @@ class FederationService:
         else:
             self._completed_rounds = record.round
 
-    def _install_model(self, version: int) -> None:
-        snapshot = self._store.latest_model()
-        assert snapshot.version == version
+    def _install_model(self, snapshot: ModelSnapshot, payload: bytes) -> None:
         self._global_version = snapshot.version
         self._global_sha256 = snapshot.sha256
         self._global_state = snapshot.state
-        self._global_payload = self._store.model_file_bytes(version)
+        self._global_payload = payload
 
     def _start_evaluation(self, record: RoundRecord) -> None:
         candidates = [cid for cid in self._connected_ids() if self._clients[cid].num_test_examples > 0]
@@ -609,7 +623,8 @@ class FederationService:
             tasks = self._store.tasks(record.round, record.attempt, KIND_FIT)
             phase = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=DeltaAccumulator(self._global_state))
             for accepted in self._store.accepted_updates(record.round, record.attempt):
-                self._accumulate(phase, accepted, self._store.load_delta(accepted.task_id))
+                update = tensor_pb2.ModelUpdate.FromString(self._store.update_payload(accepted.task_id))
+                self._accumulate(phase, accepted, self._decode_delta(update, self._global_state))
             self._open = phase
             log.info("resumed round %d with %d journaled update(s)", record.round, len(phase.done))
             return

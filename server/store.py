@@ -1,10 +1,12 @@
-"""Durable federation state: SQLite for records, atomically written files for tensors.
+"""Durable federation state: SQLite for records and the update journal, files for models.
 
 The server process keeps nothing that matters only in memory: model versions (with hashes),
 the round counter, strategy state and the journal of accepted updates are all here, so a
-``kill -9`` at any moment loses nothing that was acknowledged. A tensor file is written and
-renamed into place before the row that refers to it is committed; a file without a row is
-an orphan that is never read.
+``kill -9`` at any moment loses nothing that was acknowledged. Accepted updates are journaled
+as the bytes the client sent (compressed encodings stay compressed), and concurrent journal
+writes share one transaction and one fsync (group commit). A model file is written and renamed
+into place before the row that refers to it is committed; a file without a row is an orphan
+that is never read.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ CREATE TABLE IF NOT EXISTS tasks (
 CREATE TABLE IF NOT EXISTS updates (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     attempt INTEGER NOT NULL, num_examples INTEGER NOT NULL, train_loss REAL, bytes_up INTEGER NOT NULL,
-    accepted_unix REAL NOT NULL);
+    accepted_unix REAL NOT NULL, payload BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS evaluations (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     num_examples INTEGER NOT NULL, ade_m REAL NOT NULL, fde_m REAL NOT NULL, loss REAL NOT NULL);
@@ -96,6 +98,15 @@ class EvaluationRecord:
 
 
 @dataclass
+class _JournalWrite:
+    task: TaskRecord
+    update: AcceptedUpdate
+    payload: bytes
+    done: bool = False
+    error: BaseException | None = None
+
+
+@dataclass
 class RoundRecord:
     round: int
     attempt: int
@@ -124,10 +135,11 @@ class StateStore:
     def __init__(self, state_dir: Path) -> None:
         self.state_dir = Path(state_dir)
         self._models_dir = self.state_dir / "models"
-        self._updates_dir = self.state_dir / "updates"
-        for folder in (self._models_dir, self._updates_dir):
-            folder.mkdir(parents=True, exist_ok=True)
+        self._models_dir.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
+        self._journal_cond = threading.Condition()
+        self._journal_pending: list[_JournalWrite] = []
+        self._journal_flushing = False
         self._db = sqlite3.connect(self.state_dir / "federation.sqlite3", check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
@@ -160,9 +172,10 @@ class StateStore:
     def _strategy_path(self, version: int) -> Path:
         return self._models_dir / f"strategy-{version:06d}.pb"
 
-    def _write_tensors(self, path: Path, state: Mapping[str, torch.Tensor], **fields: object) -> None:
-        message = tensor_pb2.ModelState(tensors=encode_state(state, tensor_pb2.ENCODING_RAW), **fields)
-        atomic_write(path, message.SerializeToString())
+    def _write_tensors(self, path: Path, state: Mapping[str, torch.Tensor], **fields: object) -> bytes:
+        payload = tensor_pb2.ModelState(tensors=encode_state(state, tensor_pb2.ENCODING_RAW), **fields).SerializeToString()
+        atomic_write(path, payload)
+        return payload
 
     @staticmethod
     def _read_tensors(path: Path) -> tuple[tensor_pb2.ModelState, dict[str, torch.Tensor]]:
@@ -296,26 +309,45 @@ class StateStore:
 
     # -- the journal of accepted work ----------------------------------------------------
 
-    def _update_path(self, task_id: str) -> Path:
-        return self._updates_dir / f"{task_id}.pb"
+    def journal_update(self, task: TaskRecord, update: AcceptedUpdate, payload: bytes) -> None:
+        """Make an accepted update durable: once this returns it survives any crash.
 
-    def journal_update(self, task: TaskRecord, update: AcceptedUpdate, delta: Mapping[str, torch.Tensor]) -> None:
-        """Make an accepted update durable: once this returns it survives any crash."""
-        self._write_tensors(self._update_path(task.task_id), delta)
-        with self._transaction() as db:
-            db.execute(
-                "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    task.task_id,
-                    task.client_id,
-                    task.round,
-                    task.attempt,
-                    update.num_examples,
-                    update.train_loss,
-                    update.bytes_up,
-                    time.time(),
-                ),
-            )
+        Callers arriving while a write is under way queue up; the next writer commits the
+        whole queue in one transaction, so ten simultaneous uploads cost about one fsync.
+        """
+        entry = _JournalWrite(task, update, payload)
+        with self._journal_cond:
+            self._journal_pending.append(entry)
+            while not entry.done:
+                if self._journal_flushing:
+                    self._journal_cond.wait()
+                    continue
+                batch, self._journal_pending = self._journal_pending, []
+                self._journal_flushing = True
+                self._journal_cond.release()
+                try:
+                    self._write_journal_batch(batch)
+                finally:
+                    self._journal_cond.acquire()
+                    self._journal_flushing = False
+                    self._journal_cond.notify_all()
+        if entry.error is not None:
+            raise entry.error
+
+    def _write_journal_batch(self, batch: list[_JournalWrite]) -> None:
+        rows = [
+            (e.task.task_id, e.task.client_id, e.task.round, e.task.attempt, e.update.num_examples,
+             e.update.train_loss, e.update.bytes_up, time.time(), e.payload)
+            for e in batch
+        ]
+        try:
+            with self._transaction() as db:
+                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        except sqlite3.Error as error:
+            for entry in batch:
+                entry.error = error
+        for entry in batch:
+            entry.done = True
 
     def accepted_updates(self, round_number: int, attempt: int) -> list[AcceptedUpdate]:
         rows = self._query(
@@ -328,8 +360,8 @@ class StateStore:
     def is_accepted(self, task_id: str) -> bool:
         return bool(self._query("SELECT 1 FROM updates WHERE task_id=?", (task_id,)))
 
-    def load_delta(self, task_id: str) -> dict[str, torch.Tensor]:
-        return self._read_tensors(self._update_path(task_id))[1]
+    def update_payload(self, task_id: str) -> bytes:
+        return bytes(self._query("SELECT payload FROM updates WHERE task_id=?", (task_id,))[0][0])
 
     def record_evaluation(self, task: TaskRecord, result: EvaluationRecord) -> None:
         with self._transaction() as db:
@@ -355,12 +387,15 @@ class StateStore:
         new_state: Mapping[str, torch.Tensor],
         strategy_state: Mapping[str, torch.Tensor],
         next_phase: str,
-    ) -> int:
-        """Store the aggregated model as the next version and close the round's fit phase."""
+    ) -> tuple[ModelSnapshot, bytes]:
+        """Store the aggregated model as the next version, close the fit phase, drop its journal bytes.
+
+        Returns the new snapshot and its serialized ModelState, so nothing is read back.
+        """
         version = record.model_version + 1
         digest = state_sha256(new_state)
         meta = dict(self._query("SELECT key, value FROM meta"))
-        self._write_tensors(
+        payload = self._write_tensors(
             self._model_path(version),
             new_state,
             version=version,
@@ -368,20 +403,21 @@ class StateStore:
             model_name=meta["model_name"],
             model_hparams_json=meta["model_hparams_json"],
         )
-        self._write_tensors(self._strategy_path(version), strategy_state)
+        if strategy_state:
+            self._write_tensors(self._strategy_path(version), strategy_state)
         with self._transaction() as db:
             db.execute("INSERT OR REPLACE INTO models VALUES (?, ?, ?, ?)", (version, digest, record.round, time.time()))
             self._close_row(db, record, next_phase)
-        self._remove_update_files(record)
         self._prune_model_files(version)
-        return version
+        snapshot = ModelSnapshot(
+            version, digest, record.round, dict(new_state), meta["model_name"], meta["model_hparams_json"]
+        )
+        return snapshot, payload
 
     def close_round(self, record: RoundRecord, phase: str) -> None:
         """Close a round with no new model: a failed fit attempt or a finished evaluation."""
         with self._transaction() as db:
             self._close_row(db, record, phase)
-        if phase == PHASE_FAILED:
-            self._remove_update_files(record)
 
     @staticmethod
     def _close_row(db: sqlite3.Connection, record: RoundRecord, phase: str) -> None:
@@ -390,6 +426,8 @@ class StateStore:
             "UPDATE rounds SET phase=?, closed_unix=?, stats=? WHERE round=? AND attempt=?",
             (phase, closed, json.dumps(record.stats), record.round, record.attempt),
         )
+        # the fit phase is over either way: its journal has served its purpose
+        db.execute("UPDATE updates SET payload=x'' WHERE round=? AND attempt=?", (record.round, record.attempt))
 
     def add_to_round_stat(self, round_number: int, attempt: int, stat: str, amount: int) -> None:
         """Count something that happens after a round closed (a late update) in that round."""
@@ -400,10 +438,6 @@ class StateStore:
             db.execute(
                 "UPDATE rounds SET stats=? WHERE round=? AND attempt=?", (json.dumps(stats), round_number, attempt)
             )
-
-    def _remove_update_files(self, record: RoundRecord) -> None:
-        for update in self.accepted_updates(record.round, record.attempt):
-            self._update_path(update.task_id).unlink(missing_ok=True)
 
     def _prune_model_files(self, newest_version: int) -> None:
         for path in self._models_dir.glob("*.pb"):

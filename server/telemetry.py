@@ -19,6 +19,14 @@ class ServerTelemetry:
         self.round_duration = Histogram(
             "fedvru_round_duration_seconds", "Fit phase duration", buckets=ROUND_DURATION_BUCKETS_S, registry=r
         )
+        self.update_seconds = Histogram(
+            "fedvru_update_processing_seconds", "Decode, validate, journal and accumulate one accepted update",
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5), registry=r,
+        )
+        self.close_seconds = Histogram(
+            "fedvru_round_close_seconds", "Aggregate and commit a fit phase, or close an evaluation",
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5), registry=r,
+        )
         self.clients_connected = Gauge("fedvru_clients_connected", "Clients seen within the heartbeat window", registry=r)
         self.clients_selected = Gauge("fedvru_clients_selected", "Clients asked in the open round", registry=r)
         self.availability_timeouts = Counter(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import cv2
@@ -35,22 +36,17 @@ from fedvru.perception.detection import (
     nms,
     yolo11_anchor_count,
 )
-from fedvru.perception.sort import SortConfig, SortTracker
+from fedvru.perception.sort import SortConfig, SortTracker, iou_matrix
 
 INPUT_PX = 640
 ANCHORS = 8400
 NUM_CLASSES = 4  # COCO person, bicycle, car, motorcycle: every class rule needs no more
 COCO_CAR = 2
 OPSET = 13  # OpenCV 4.x DNN and onnxruntime both run it
-BACKENDS = [
-    "opencv",
-    pytest.param(
-        "onnxruntime",
-        marks=pytest.mark.skipif(
-            importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime (optional backend) not installed"
-        ),
-    ),
-]
+NEEDS_ONNXRUNTIME = pytest.mark.skipif(
+    importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime (optional backend) not installed"
+)
+BACKENDS = ["opencv", pytest.param("onnxruntime", marks=NEEDS_ONNXRUNTIME)]
 YOLO_FASTEST = "yolo-fastest-1.1"
 
 
@@ -220,6 +216,7 @@ def test_confidence_threshold_is_strict_at_tau(tmp_path: Path) -> None:
         [scores_for(COCO_PERSON, 0.39), scores_for(COCO_PERSON, 0.41), scores_for(COCO_PERSON, 0.6)],
     )
     assert DetectorSpec("onnx", model_path=model).confidence_threshold == 0.4
+    assert DetectorSpec("onnx", model_path=model).resolved_nms_iou_threshold == 0.7  # Ultralytics' default
     default = onnx_detector(model, "opencv")
     np.testing.assert_allclose(default.detect(grey_frame(640, 640)).scores, [0.6, 0.41], atol=1e-6)
     strict = onnx_detector(model, "opencv", confidence_threshold=0.5)
@@ -280,6 +277,26 @@ def test_a_segmentation_export_with_two_outputs_is_refused(tmp_path: Path, backe
     model = write_shaped_model(tmp_path / "seg.onnx", (1, 116, 8400), (1, 32, 160, 160))
     with pytest.raises(ValueError, match="a YOLO11 detection export has one"):
         onnx_detector(model, backend)
+
+
+@NEEDS_ONNXRUNTIME
+def test_onnxruntime_refuses_an_export_of_another_task(tmp_path: Path) -> None:
+    """A pose head (1×56×8400) passes the shape check; Ultralytics' metadata tells it apart."""
+    path = write_shaped_model(tmp_path / "pose.onnx", (1, 56, ANCHORS))
+    model = onnx.load(str(path))
+    helper.set_model_props(model, {"task": "pose"})
+    onnx.save(model, str(path))
+    with pytest.raises(ValueError, match="an Ultralytics 'pose' export, not a detection model"):
+        onnx_detector(path, "onnxruntime")
+
+
+def test_onnxruntime_backend_without_the_package_says_how_to_get_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model = write_yolo11_model(tmp_path / "m.onnx", [[320, 320, 64, 128]], [scores_for(COCO_PERSON, 0.9)])
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # what an absent package looks like to import
+    with pytest.raises(ImportError, match="pip install onnxruntime"):
+        onnx_detector(model, "onnxruntime")
 
 
 def test_frames_must_be_bgr_uint8(tmp_path: Path) -> None:
@@ -389,7 +406,10 @@ def test_darknet_finds_the_walkers_of_pets09(
     cfg, weights = yolo_fastest(name)
     detector = load_detector(DetectorSpec("darknet", model_path=weights, config_path=cfg, input_size_px=input_size_px))
     for frame in pets09_frames.values():
-        assert_walkers(detector.detect(frame), frame, minimum=3)
+        detections = detector.detect(frame)
+        assert_walkers(detections, frame, minimum=3)
+        overlaps = iou_matrix(detections.boxes_xyxy, detections.boxes_xyxy)[np.triu_indices(len(detections), 1)]
+        assert (overlaps <= 0.45).all(), "Darknet's NMS default (0.45) leaves no duplicate walker"
 
 
 def test_hog_finds_people_on_pets09(pets09_frames: dict[int, np.ndarray]) -> None:
