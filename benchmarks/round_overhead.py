@@ -38,8 +38,15 @@ On a machine with fewer cores than processes the clients and the server share co
 times stretch; (a) counts a client's stretched compute as the client's, which flatters the
 server. Each client's CPU time of its compute is recorded next to its wall time for that reason.
 
-Server phases are timed by wrapping methods of the live service, store and strategy objects
-(the server code is not changed); per-update phases are summed over the round's updates.
+Server phases are the server's own figures, read from its telemetry registry rather than by
+reaching into its objects, so that the benchmark measures the server as deployed and survives
+refactors of its internals: ``fedvru_update_processing_seconds`` (per accepted update: decode,
+validate, journal and accumulate, waits for the lock and the group commit included) and
+``fedvru_round_close_seconds`` (per close: aggregate and commit). The histograms accumulate over
+the whole federation, so a watcher thread snapshots their sums and counts at the close of the
+last warm-up round and of the last measured round, and the report covers the measured rounds
+only. It polls the server's round counter every millisecond only during the round whose close
+it waits for (the last warm-up round and the last measured round), coarsely otherwise.
 
     python benchmarks/round_overhead.py [--clients 10] [--rounds 10] [--warmup 2]
         [--encodings raw,fp16,int8,topk] [--out DIR] [--quick]
@@ -48,8 +55,6 @@ Server phases are timed by wrapping methods of the live service, store and strat
 from __future__ import annotations
 
 import argparse
-import bisect
-import functools
 import json
 import multiprocessing
 import os
@@ -61,9 +66,9 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from multiprocessing.context import SpawnProcess
 from multiprocessing.queues import Queue
 from pathlib import Path
@@ -72,15 +77,15 @@ from typing import Any, get_args
 import grpc
 import numpy as np
 import torch
+from prometheus_client import CollectorRegistry
 
 from fedvru.client.agent import GlobalModel, decode_model_payload
 from fedvru.client.connection import Backoff, FederationConnection
 from fedvru.common.codec import ENCODING_BY_NAME, encode_state
 from fedvru.common.models import build_model
 from fedvru.proto import federation_pb2, tensor_pb2
-from fedvru.server.app import start_server
+from fedvru.server.app import RunningServer, start_server
 from fedvru.server.config import EncodingName, ServerConfig
-from fedvru.server.service import FederationService
 from fedvru.server.store import PHASE_DONE, StateStore
 
 ENCODINGS: tuple[str, ...] = get_args(EncodingName)
@@ -107,7 +112,9 @@ DEFINITIONS = {
     "last_ack_to_close": "the last acknowledgement reached its client -> the driver closed (< 0: closed first)",
     "clients_cpu": "CPU time of the client processes from task receipt to ack, summed over the round's clients",
     "server_cpu": "CPU time of the server process over the whole federation, divided by its rounds",
-    "server_phases": "wall time inside wrapped server methods, summed per round",
+    "update_processing": "server telemetry fedvru_update_processing_seconds over the measured rounds: "
+    "decode + validate + journal + accumulate per accepted update (mean, count)",
+    "round_close": "server telemetry fedvru_round_close_seconds over the measured rounds: aggregate + commit per close (mean, count)",
 }
 HEADER_DEFINITIONS = ("overhead_a", "overhead_b", "round", "compute", "end_to_end")
 GOAL_OVERHEAD_MS = 100.0
