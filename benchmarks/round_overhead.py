@@ -43,10 +43,10 @@ reaching into its objects, so that the benchmark measures the server as deployed
 refactors of its internals: ``fedvru_update_processing_seconds`` (per accepted update: decode,
 validate, journal and accumulate, waits for the lock and the group commit included) and
 ``fedvru_round_close_seconds`` (per close: aggregate and commit). The histograms accumulate over
-the whole federation, so a watcher thread snapshots their sums and counts at the close of the
-last warm-up round and of the last measured round, and the report covers the measured rounds
-only. It polls the server's round counter every millisecond only during the round whose close
-it waits for (the last warm-up round and the last measured round), coarsely otherwise.
+the whole federation, so a watcher thread snapshots their sums and counts at the end of the
+warm-up and of the measured rounds, and the report covers the measured rounds only (see
+``PhaseSnapshots``: it polls finely only during the last warm-up round, and the clients hold the
+trailing round's task until the last snapshot is taken, which that round's timing does not feed).
 
     python benchmarks/round_overhead.py [--clients 10] [--rounds 10] [--warmup 2]
         [--encodings raw,fp16,int8,topk] [--out DIR] [--quick]
@@ -66,11 +66,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing.context import SpawnProcess
 from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event as EventType
 from pathlib import Path
 from typing import Any, get_args
 
@@ -100,6 +101,10 @@ CHUNK_BYTES = 1 << 20
 ROUND_TIMEOUT_S = 3600.0
 ENCODING_TIMEOUT_S = 900.0
 WORKER_EXIT_TIMEOUT_S = 30.0
+UPDATE_METRIC = "fedvru_update_processing_seconds"
+CLOSE_METRIC = "fedvru_round_close_seconds"
+COARSE_POLL_S = 0.05
+FINE_POLL_S = 0.001
 DEFINITIONS = {
     "overhead_a": "round - slowest client's compute  [the headline]",
     "overhead_b": "round - slowest client's end_to_end",
@@ -149,6 +154,7 @@ class ClientJob:
     address: str
     index: int
     seed: int
+    hold_round: int  # its task waits for the pool's release before any work (see PhaseSnapshots)
 
 
 @dataclass(frozen=True)
@@ -194,7 +200,7 @@ def noise_update(task: federation_pb2.Task, model: GlobalModel, generator: torch
     ).SerializeToString()
 
 
-def run_client(job: ClientJob) -> list[TaskTiming]:
+def run_client(job: ClientJob, release: EventType) -> list[TaskTiming]:
     """A vehicle that does everything of a fit task except training, until the federation ends."""
     connection = FederationConnection(
         job.address,
@@ -223,6 +229,8 @@ def run_client(job: ClientJob) -> list[TaskTiming]:
                 time.sleep(response.retry_after_ms / 1000.0)
                 continue
             task = response.task
+            if task.round == job.hold_round and not release.wait(ENCODING_TIMEOUT_S):
+                raise RuntimeError(f"round {task.round} was never released")
             received_unix, task_cpu_start = time.time(), time.process_time()
             if model is None or model.version != task.model_version:
                 payload = connection.download_model(client_id, task.model_version)
@@ -244,12 +252,12 @@ def run_client(job: ClientJob) -> list[TaskTiming]:
         connection.close()
 
 
-def client_process(jobs: Queue[ClientJob | None], reports: Queue[dict[str, Any]]) -> None:
+def client_process(jobs: Queue[ClientJob | None], reports: Queue[dict[str, Any]], release: EventType) -> None:
     """Serve one job per encoding; plain dicts go back so that nothing depends on pickled classes."""
     torch.set_num_threads(1)
     for job in iter(jobs.get, None):
         try:
-            reports.put({"client": job.index, "tasks": [asdict(t) for t in run_client(job)]})
+            reports.put({"client": job.index, "tasks": [asdict(t) for t in run_client(job, release)]})
         except Exception as error:  # noqa: BLE001 - any failure must reach the parent, which would wait otherwise
             reports.put({"client": job.index, "error": f"{type(error).__name__}: {error}"})
 
@@ -260,18 +268,23 @@ class ClientPool:
     def __init__(self, clients: int) -> None:
         context = multiprocessing.get_context("spawn")
         self._reports: Queue[dict[str, Any]] = context.Queue()
+        self._release: EventType = context.Event()
         self._jobs: list[Queue[ClientJob | None]] = [context.Queue() for _ in range(clients)]
         self._processes: list[SpawnProcess] = [
-            context.Process(target=client_process, args=(jobs, self._reports), name=f"bench-client-{index}", daemon=True)
+            context.Process(
+                target=client_process, args=(jobs, self._reports, self._release), name=f"bench-client-{index}", daemon=True
+            )
             for index, jobs in enumerate(self._jobs)
         ]
         for process in self._processes:
             process.start()
 
-    def run(self, address: str, seed: int) -> list[TaskTiming]:
-        """Let every client take part in the federation at ``address`` until it finishes."""
+    def run(self, address: str, seed: int, hold_round: int) -> list[TaskTiming]:
+        """Let every client take part in the federation at ``address`` until it finishes, holding
+        its task of ``hold_round`` until ``release_held``."""
+        self._release.clear()  # set by the previous federation; nothing can release this one yet
         for index, jobs in enumerate(self._jobs):
-            jobs.put(ClientJob(address, index, seed * 1000 + index))
+            jobs.put(ClientJob(address, index, seed * 1000 + index, hold_round))
         timings: list[TaskTiming] = []
         for _ in self._jobs:
             try:
@@ -282,6 +295,9 @@ class ClientPool:
                 raise RuntimeError(f"client {report['client']} failed: {report['error']}")
             timings.extend(TaskTiming(**task) for task in report["tasks"])
         return timings
+
+    def release_held(self) -> None:
+        self._release.set()
 
     def close(self) -> None:
         """Ask every client process to exit; terminate those still running after a shared deadline
@@ -308,60 +324,112 @@ def client_pool(clients: int) -> Iterator[ClientPool]:
 # --- the server and its phases ---------------------------------------------------------------
 
 
-@dataclass
-class PhaseRecorder:
-    """Start time and duration of every call of the wrapped server methods, by phase name.
+@dataclass(frozen=True)
+class PhaseTotals:
+    """Sums and counts of the server's two phase histograms at one moment; differences of two
+    snapshots cover exactly the rounds between them."""
 
-    gRPC worker threads record concurrently; ``list.append`` is atomic, so no lock is needed.
+    update_sum_s: float  # fedvru_update_processing_seconds
+    update_count: int
+    close_sum_s: float  # fedvru_round_close_seconds
+    close_count: int
+
+    def __sub__(self, earlier: PhaseTotals) -> PhaseTotals:
+        return PhaseTotals(
+            self.update_sum_s - earlier.update_sum_s,
+            self.update_count - earlier.update_count,
+            self.close_sum_s - earlier.close_sum_s,
+            self.close_count - earlier.close_count,
+        )
+
+
+def _sample(registry: CollectorRegistry, name: str) -> float:
+    value = registry.get_sample_value(name)
+    if value is None:
+        raise RuntimeError(f"the server no longer exports {name}")
+    return value
+
+
+class SnapshotError(RuntimeError):
+    """A phase snapshot could not be taken at its boundary; the figures would be wrong."""
+
+
+class PhaseSnapshots:
+    """The phase histograms' sums and counts at the end of the warm-up and of the measured rounds,
+    taken by a watcher thread in the server's process.
+
+    There is no public hook at a round's close, so the thread polls the registry. A snapshot at
+    the end of round b must see all updates and closes of rounds <= b and none of round b + 1,
+    and every snapshot is checked for exactly that, so a miss is an error, never a shifted figure.
+    At the end of the warm-up the window is the close of round b plus the next round's dispatch,
+    download, client compute and upload: the updates are polled finely during round b (a warm-up
+    round, whose timing does not count) and snapshot as soon as the last one is counted, the
+    closes right after. At the end of the measured rounds the clients hold the trailing
+    (unmeasured) round until ``release`` is called, so that snapshot cannot race at all and the
+    measured rounds are never polled finely.
     """
 
-    events: list[tuple[str, float, float]] = field(default_factory=list)
+    def __init__(self, server: RunningServer, plan: Plan, release: Callable[[], None]) -> None:
+        self._service = server.service
+        self._registry = server.telemetry.registry
+        self._plan = plan
+        self._release = release
+        self._stop = threading.Event()
+        self._snapshots: list[PhaseTotals] = []
+        self._error: str | None = None
+        self._thread = threading.Thread(target=self._watch, name="bench-phase-snapshots", daemon=True)
 
-    def wrap(self, owner: object, method: str, phase: str) -> None:
-        original: Callable[..., Any] = getattr(owner, method)
+    def __enter__(self) -> PhaseSnapshots:
+        self._thread.start()
+        return self
 
-        @functools.wraps(original)
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            started_unix, started = time.time(), time.perf_counter()
-            try:
-                return original(*args, **kwargs)
-            finally:
-                self.events.append((phase, started_unix, time.perf_counter() - started))
+    def __exit__(self, *exc_info: object) -> None:
+        self._stop.set()
+        self._thread.join()
 
-        setattr(owner, method, timed)
+    def _await(self, metric: str, expected: int, poll_s: float) -> tuple[float, int]:
+        """Poll until ``metric`` counts ``expected`` observations; then its sum and count, checked
+        not to have moved past ``expected`` while they were read."""
+        while (count := int(_sample(self._registry, f"{metric}_count"))) < expected:
+            if self._stop.wait(poll_s):
+                raise SnapshotError(f"the federation ended before {metric} counted {expected}")
+        total = _sample(self._registry, f"{metric}_sum")
+        recount = int(_sample(self._registry, f"{metric}_count"))
+        if count != expected or recount != expected:
+            raise SnapshotError(f"the snapshot came too late: {metric} counted {max(count, recount)}, expected {expected}")
+        return total, count
 
+    def _snapshot(self, boundary: int, poll_s: float) -> PhaseTotals:
+        update_sum, update_count = self._await(UPDATE_METRIC, self._plan.clients * boundary, poll_s)
+        close_sum, close_count = self._await(CLOSE_METRIC, boundary, poll_s)
+        return PhaseTotals(update_sum, update_count, close_sum, close_count)
 
-# (owner, method, phase): the first four run once per update (journal and accumulate under the
-# service lock), the rest once per round, at its close (all of it under the service lock).
-SERVER_PHASES = (
-    ("service", "submit_update", "submit"),
-    ("service", "_decode_delta", "decode_validate"),
-    ("store", "journal_update", "journal"),
-    ("service", "_accumulate", "accumulate"),
-    ("service", "_close_phase", "close"),
-    ("strategy", "aggregate", "aggregate"),
-    ("store", "commit_round", "commit"),
-    ("service", "_install_model", "install"),
-)
-PHASE_NAMES = tuple(phase for _, _, phase in SERVER_PHASES)
+    def _watch(self) -> None:
+        warmup = self._plan.warmup
+        try:
+            while self._service.completed_rounds < warmup - 1:  # until the last warm-up round opened
+                if self._stop.wait(COARSE_POLL_S):
+                    raise SnapshotError("the federation ended during the warm-up")
+            self._snapshots.append(self._snapshot(warmup, FINE_POLL_S))
+            self._snapshots.append(self._snapshot(warmup + self._plan.rounds, COARSE_POLL_S))
+        except SnapshotError as error:
+            self._error = str(error)
+        finally:
+            self._release()
 
-
-def instrument(service: FederationService) -> PhaseRecorder:
-    """Time the server's phases on its live objects; private names on purpose (no server change).
-
-    Called before any client connects, so no call of a round is missed.
-    """
-    owners = {"service": service, "store": service._store, "strategy": service._strategy}
-    recorder = PhaseRecorder()
-    for owner, method, phase in SERVER_PHASES:
-        recorder.wrap(owners[owner], method, phase)
-    return recorder
+    def measured(self) -> PhaseTotals:
+        """The figures of the measured rounds alone; call once the watcher stopped."""
+        if self._error is not None:
+            raise RuntimeError(f"phase telemetry: {self._error}")
+        warmed_up, measured_end = self._snapshots
+        return measured_end - warmed_up
 
 
 def server_config(plan: Plan, encoding: str, state_dir: Path) -> ServerConfig:
     return ServerConfig(
         listen_address="127.0.0.1:0",
         metrics_port=0,
+        insecure=True,  # loopback only: plaintext and no vehicle authentication, as FederationConnection speaks
         state_dir=state_dir,
         num_rounds=plan.total_rounds,
         model=MODEL,
@@ -380,7 +448,7 @@ def server_config(plan: Plan, encoding: str, state_dir: Path) -> ServerConfig:
 class ServerRun:
     history: list[dict[str, Any]]
     opened_unix: list[float]  # round r opened at opened_unix[r - 1]
-    phase_events: list[tuple[str, float, float]]
+    phases: PhaseTotals  # the server's own phase figures over the measured rounds only
     timings: list[TaskTiming]
     server_cpu_s: float  # this process's CPU time while the federation ran
     topk_fraction: float
@@ -392,12 +460,15 @@ def run_encoding(plan: Plan, encoding: str, pool: ClientPool) -> ServerRun:
         config = server_config(plan, encoding, Path(folder) / "state")
         server = start_server(config)
         try:
-            recorder = instrument(server.service)
-            cpu_start = time.process_time()
-            timings = pool.run(f"127.0.0.1:{server.port}", seed=ENCODINGS.index(encoding))
-            if not server.wait_finished(ENCODING_TIMEOUT_S):
-                raise RuntimeError(f"the {encoding} federation did not finish")
-            server_cpu_s = time.process_time() - cpu_start
+            with PhaseSnapshots(server, plan, pool.release_held) as snapshots:
+                cpu_start = time.process_time()
+                timings = pool.run(
+                    f"127.0.0.1:{server.port}", seed=ENCODINGS.index(encoding), hold_round=plan.total_rounds
+                )
+                if not server.wait_finished(ENCODING_TIMEOUT_S):
+                    raise RuntimeError(f"the {encoding} federation did not finish")
+                server_cpu_s = time.process_time() - cpu_start
+            phases = snapshots.measured()
             history = server.service.history()
         finally:
             server.stop(0)
@@ -406,7 +477,7 @@ def run_encoding(plan: Plan, encoding: str, pool: ClientPool) -> ServerRun:
             opened = [record.started_unix for record in store.rounds() if record.phase == PHASE_DONE]
         finally:
             store.close()
-    return ServerRun(history, opened, recorder.events, timings, server_cpu_s, config.topk_fraction)
+    return ServerRun(history, opened, phases, timings, server_cpu_s, config.topk_fraction)
 
 
 # --- analysis --------------------------------------------------------------------------------
@@ -428,17 +499,11 @@ class RoundMeasurement:
     last_ack_to_close_s: float  # the last acknowledgement -> the driver closed the round
     bytes_up: int
     bytes_down: int
-    server_phases_s: dict[str, float]
 
 
 def measure_rounds(plan: Plan, run: ServerRun) -> list[RoundMeasurement]:
     if [entry["round"] for entry in run.history] != list(range(1, plan.total_rounds + 1)):
         raise RuntimeError(f"unexpected rounds in history: {[entry['round'] for entry in run.history]}")
-    phase_sums: dict[int, dict[str, float]] = {}
-    for phase, started_unix, seconds in run.phase_events:
-        round_number = bisect.bisect_right(run.opened_unix, started_unix)
-        sums = phase_sums.setdefault(round_number, dict.fromkeys(PHASE_NAMES, 0.0))
-        sums[phase] += seconds
     measurements = []
     for r in plan.measured:
         entry = run.history[r - 1]
@@ -466,7 +531,6 @@ def measure_rounds(plan: Plan, run: ServerRun) -> list[RoundMeasurement]:
                 last_ack_to_close_s=opened + fit_s - max(t.acked_unix for t in tasks),
                 bytes_up=int(entry["bytes_up"]),
                 bytes_down=int(entry["bytes_down"]),
-                server_phases_s=phase_sums.get(r, dict.fromkeys(PHASE_NAMES, 0.0)),
             )
         )
     return measurements
@@ -474,6 +538,11 @@ def measure_rounds(plan: Plan, run: ServerRun) -> list[RoundMeasurement]:
 
 def _ms(values: Sequence[float]) -> dict[str, float]:
     return {"median": 1000 * float(np.median(values)), "p90": 1000 * float(np.percentile(values, 90))}
+
+
+def _mean_ms(sum_s: float, count: int) -> dict[str, float]:
+    """Mean of a histogram over the measured rounds; count >= 1, as the snapshots checked."""
+    return {"mean_ms": 1000 * sum_s / count, "count": count}
 
 
 def summarize(plan: Plan, encoding: str, params: int, run: ServerRun) -> dict[str, Any]:
@@ -501,9 +570,8 @@ def summarize(plan: Plan, encoding: str, params: int, run: ServerRun) -> dict[st
         "last_ack_to_close_ms": _ms([m.last_ack_to_close_s for m in rounds]),
         "bytes_up_per_round": median("bytes_up"),
         "bytes_down_per_round": median("bytes_down"),
-        "server_phases_ms_per_round": {
-            phase: 1000 * float(np.median([m.server_phases_s[phase] for m in rounds])) for phase in PHASE_NAMES
-        },
+        "update_processing": _mean_ms(run.phases.update_sum_s, run.phases.update_count),
+        "round_close": _mean_ms(run.phases.close_sum_s, run.phases.close_count),
         "rounds": [asdict(m) for m in rounds],
     }
 
@@ -562,16 +630,16 @@ def print_report(plan: Plan, results: list[dict[str, Any]], goal: dict[str, Any]
         )
     )
     print(
-        "\nCPU ms per round (server: mean over the run; clients: median of the sum over clients) and server phases,"
-        "\nwall ms per round (median; per-update phases summed over the round's updates)"
+        "\nCPU ms per round (server: mean over the run; clients: median of the sum over clients) and the server's"
+        "\nown phase telemetry over the measured rounds (wall ms, mean x count)"
     )
     print(
         _table(
-            ("encoding", "server cpu", "clients cpu", *PHASE_NAMES),
+            ("encoding", "server cpu", "clients cpu", "update processing", "round close"),
             [
                 (
                     r["encoding"], f"{r['server_cpu_ms_per_round_mean']:.0f}", f"{r['clients_cpu_ms_per_round']['median']:.0f}",
-                    *(f"{r['server_phases_ms_per_round'][p]:.1f}" for p in PHASE_NAMES),
+                    *(f"{r[name]['mean_ms']:.1f} x {r[name]['count']}" for name in ("update_processing", "round_close")),
                 )
                 for r in results
             ],

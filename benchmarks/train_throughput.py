@@ -103,10 +103,16 @@ def measure(
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--threads", default="2,1", help="comma-separated torch thread counts (default: 2,1)")
-    parser.add_argument("--batch-size", type=int, default=LocalTrainingConfig.batch_size, help="windows per step (default: 16)")
+    parser.add_argument(
+        "--batch-size", type=int, default=LocalTrainingConfig.batch_size, help="windows per step (default: 16)"
+    )
     parser.add_argument("--model", default="slstm", help="registered model with default hparams (default: slstm)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"folder for {RESULT_FILE} (default: benchmarks/results)")
-    parser.add_argument("--quick", action="store_true", help=f"train on {QUICK_FRACTION:.0%} of the windows, extrapolate")
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help=f"folder for {RESULT_FILE} (default: benchmarks/results)"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help=f"train on {QUICK_FRACTION:.0%} of the windows and extrapolate"
+    )
     args = parser.parse_args(argv)
     try:
         args.threads = [int(value) for value in args.threads.split(",") if value]
@@ -129,7 +135,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     windows = [all_windows[index] for index in order[:count]]
     params = sum(param.numel() for param in build_model(args.model).parameters())
     load_average = list(os.getloadavg())
-    measurements = [measure(args.model, windows, len(all_windows), threads, args.batch_size) for threads in args.threads]
+    measurements = [
+        measure(args.model, windows, len(all_windows), threads, args.batch_size) for threads in args.threads
+    ]
     at_goal_threads = [m for m in measurements if m.threads == GOAL_THREADS]
     summary: dict[str, Any] = {
         "benchmark": "train_throughput",
@@ -169,7 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for m in measurements:
         print(
             f"  {m.threads} thread(s): {m.windows_per_s:6.1f} windows/s  {m.agents_per_s:7.0f} agents/s  "
-            f"{m.ms_per_step:6.1f} ms/step  epoch {m.epoch_s:6.1f} s ({kind}; CPU {m.cpu_s:.1f} s of {m.wall_s:.1f} s wall)"
+            f"{m.ms_per_step:6.1f} ms/step  epoch {m.epoch_s:6.1f} s "
+            f"({kind}; CPU {m.cpu_s:.1f} s in {m.wall_s:.1f} s wall)"
         )
     if at_goal_threads:
         verdict = "met" if summary["goal"]["met"] else "NOT met"

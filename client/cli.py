@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import random
 import threading
 
@@ -10,12 +11,16 @@ import torch
 
 from fedvru.client.agent import VehicleAgent
 from fedvru.client.config import ClientConfig
-from fedvru.client.connection import Backoff, FederationConnection
+from fedvru.client.connection import Backoff, FederationConnection, ServerRefused
+from fedvru.client.security import channel_security
 from fedvru.common.cli import add_config_file_argument
 from fedvru.common.config import add_config_arguments, config_from_args
 from fedvru.common.datasets import DatasetProvider, files_shard, synthetic_shard
+from fedvru.perception.pipeline import PerceptionConfig, PerceptionProvider, detector_spec, load_calibration, open_source
 
 CONFIG_SECTION = "client"
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,11 +33,23 @@ def dataset_provider(config: ClientConfig) -> DatasetProvider:
     if config.dataset == "ethucy":
         assert config.data_path is not None
         return files_shard(config.data_path, config.shard_index, config.num_shards)
+    if config.dataset == "perception":
+        assert config.perception_source is not None
+        detector = detector_spec(
+            config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px
+        )
+        return PerceptionProvider(
+            open_source(config.perception_source_kind, config.perception_source, detector, config.perception_fps),
+            load_calibration(config.perception_homography, config.perception_metres_per_pixel),
+            PerceptionConfig(max_frames=config.perception_max_frames),
+            keep_dir=config.state_dir / "perception" if config.perception_keep_files else None,
+        )
     return synthetic_shard(config.shard_index, config.num_shards, config.data_seed)
 
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(ClientConfig, args, CONFIG_SECTION)
+    security = channel_security(config)
     torch.set_num_threads(max(1, args.torch_threads))
     # The first optimiser built in a process pays a one-off ~1 s import inside torch; pay it
     # now rather than inside the first round's time budget.
@@ -45,10 +62,15 @@ def run(args: argparse.Namespace) -> int:
         backoff=Backoff(config.initial_backoff_s, config.max_backoff_s, rng),
         stop=stop,
         chunk_bytes=config.chunk_bytes,
+        security=security,
     )
     agent = VehicleAgent(config, dataset_provider(config), connection, stop, rng)
     try:
         agent.run()
+    except ServerRefused as refusal:
+        # e.g. UNAUTHENTICATED: a revoked vehicle or a wrong token; retrying would not help
+        log.error("the server refused this vehicle: %s", refusal)
+        return 2
     finally:
         stop.set()
         connection.close()

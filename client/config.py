@@ -7,17 +7,36 @@ from pathlib import Path
 from typing import Literal
 
 from fedvru.common.config import require, setting
+from fedvru.perception.detection import DetectorKind
+from fedvru.perception.pipeline import SourceKind
+
+# The token is read from a file or from this variable, never from a setting, so that it shows
+# neither in ``ps`` (a flag) nor in the repr of the config.
+TOKEN_ENVIRONMENT_VARIABLE = "FEDVRU_TOKEN"
 
 
 @dataclass(frozen=True)
 class ClientConfig:
     server_address: str = setting("127.0.0.1:50051", "host:port of the aggregation server")
     state_dir: Path = setting(Path("fedvru-client"), "folder keeping this vehicle's persistent client id")
-    dataset: Literal["synthetic", "ethucy"] = setting("synthetic", "training data: built-in synthetic crowds or ETH/UCY-format files")
+    dataset: Literal["synthetic", "ethucy", "perception"] = setting(
+        "synthetic", "training data: built-in synthetic crowds, ETH/UCY-format files, or what this vehicle's camera saw"
+    )
     data_path: Path | None = setting(None, "folder or file of ETH/UCY-format trajectories (dataset=ethucy)")
     shard_index: int = setting(0, "which shard of the data this vehicle holds")
     num_shards: int = setting(1, "how many shards the data is split into")
     data_seed: int = setting(0, "seed of the synthetic crowds")
+    perception_source_kind: SourceKind = setting("video", "what perception_source is: video, camera index, images folder, det.txt")
+    perception_source: str | None = setting(None, "the recording or camera the vehicle perceives (dataset=perception)")
+    perception_fps: float | None = setting(None, "frames per second of the source; needed for images and det, overrides a video's own")
+    perception_max_frames: int | None = setting(None, "perceive at most this many frames (a camera needs it: the run must end)")
+    perception_detector: DetectorKind | None = setting(None, "detector kind; None: from perception_model's suffix (.onnx, .cfg)")
+    perception_model: Path | None = setting(None, "YOLO11 .onnx export, or Darknet .cfg (with perception_weights)")
+    perception_weights: Path | None = setting(None, "Darknet .weights beside perception_model's .cfg")
+    perception_input_size_px: int | None = setting(None, "detector input side in pixels; None: the model's own")
+    perception_homography: Path | None = setting(None, "image→world homography (ETH/UCY H.txt layout): trajectories in metres")
+    perception_metres_per_pixel: float | None = setting(None, "scale of a top-down camera, instead of perception_homography")
+    perception_keep_files: bool = setting(False, "also write tracks and trajectories to state_dir/perception (never sent anywhere)")
     train_seed: int = setting(0, "seed of local batch order")
     long_poll_s: float = setting(20.0, "longest wait of one task pull")
     time_budget_fraction: float = setting(0.8, "share of a round's remaining time spent training; the rest is for the upload")
@@ -27,13 +46,36 @@ class ClientConfig:
     max_backoff_s: float = setting(20.0, "longest retry delay (exponential backoff with full jitter)")
     rpc_timeout_s: float = setting(30.0, "deadline of one unary call or stream")
     chunk_bytes: int = setting(1 << 20, "bytes per upload chunk")
+    tls_ca_file: Path | None = setting(None, "CA certificate (PEM) the server's certificate must chain to; turns on TLS")
+    tls_server_name: str | None = setting(None, "name the server's certificate must carry, if not the host in server_address")
+    tls_cert_file: Path | None = setting(None, "this vehicle's certificate (PEM) for a server with mutual TLS")
+    tls_key_file: Path | None = setting(None, "private key (PEM) of tls_cert_file")
+    token_file: Path | None = setting(
+        None, f"file holding this vehicle's bearer token ({TOKEN_ENVIRONMENT_VARIABLE} works too; never pass the token itself)"
+    )
+    insecure: bool = setting(False, "explicitly allow plaintext gRPC when tls_ca_file is not set (loopback tests only)")
 
     def __post_init__(self) -> None:
         require(self.num_shards >= 1 and 0 <= self.shard_index < self.num_shards, "need 0 <= shard_index < num_shards")
         require(self.dataset != "ethucy" or self.data_path is not None, "dataset=ethucy needs data_path")
+        require(self.dataset != "perception" or self.perception_source is not None, "dataset=perception needs perception_source")
+        require(
+            self.dataset != "perception" or (self.perception_homography is None) != (self.perception_metres_per_pixel is None),
+            "dataset=perception needs perception_homography or perception_metres_per_pixel (one of them): "
+            "a model trained in metres must not learn from pixels",
+        )
+        require(
+            self.perception_source_kind != "camera" or self.perception_max_frames is not None,
+            "a camera source needs perception_max_frames",
+        )
         require(self.long_poll_s > 0, "long_poll_s must be > 0")
         require(0.0 < self.time_budget_fraction <= 1.0, "time_budget_fraction must be in (0, 1]")
         require(self.slowdown >= 1.0, "slowdown must be >= 1")
         require(0.0 <= self.dropout_probability <= 1.0, "dropout_probability must be in [0, 1]")
         require(0 < self.initial_backoff_s <= self.max_backoff_s, "need 0 < initial_backoff_s <= max_backoff_s")
         require(self.rpc_timeout_s > 0 and self.chunk_bytes > 0, "rpc_timeout_s and chunk_bytes must be > 0")
+        require((self.tls_cert_file is None) == (self.tls_key_file is None), "tls_cert_file and tls_key_file go together")
+        require(
+            self.tls_ca_file is not None or (self.insecure and self.tls_cert_file is None and self.token_file is None),
+            "TLS is required: set tls_ca_file (or insecure=true, without a token or certificate, to allow plaintext)",
+        )

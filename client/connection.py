@@ -15,6 +15,7 @@ from typing import TypeVar
 
 import grpc
 
+from fedvru.client.security import ChannelSecurity
 from fedvru.common.codec import split_bytes
 from fedvru.proto import federation_pb2, federation_pb2_grpc
 
@@ -70,14 +71,17 @@ class FederationConnection:
         backoff: Backoff,
         stop: threading.Event,
         chunk_bytes: int,
+        security: ChannelSecurity | None = None,
     ) -> None:
-        self._channel = grpc.insecure_channel(
-            address,
-            options=[
-                ("grpc.max_receive_message_length", GRPC_MESSAGE_LIMIT_BYTES),
-                ("grpc.max_send_message_length", GRPC_MESSAGE_LIMIT_BYTES),
-            ],
-        )
+        """``security`` None is a plaintext channel, for servers explicitly started ``insecure`` on loopback."""
+        options = [
+            ("grpc.max_receive_message_length", GRPC_MESSAGE_LIMIT_BYTES),
+            ("grpc.max_send_message_length", GRPC_MESSAGE_LIMIT_BYTES),
+        ]
+        if security is None:
+            self._channel = grpc.insecure_channel(address, options=options)
+        else:
+            self._channel = grpc.secure_channel(address, security.credentials, options=options + security.channel_options())
         self._stub = federation_pb2_grpc.FederationStub(self._channel)
         self._rpc_timeout_s = rpc_timeout_s
         self._backoff = backoff

@@ -17,6 +17,7 @@ COMMANDS = {
     "simulate": "fedvru.server.simulation",
     "benchmark": "fedvru.server.trajectory_benchmark",
     "track": "fedvru.perception.mot",
+    "perceive": "fedvru.perception.cli",
 }
 
 

@@ -10,7 +10,7 @@ window) at every step, so they share :class:`GaussianLstm` and differ in the poo
 * ``olstm`` (:class:`OccupancyLstm`): the occupancy grid, the number of neighbours per cell;
 * ``vlstm`` (:class:`VanillaLstm`): nothing.
 
-``cv`` (:class:`ConstantVelocity`) is the parameter-free baseline that beats all of them on
+``cv`` (:class:`ConstantVelocity`) is the parameter-free baseline that outperforms them on
 ETH/UCY (Schöller et al., "What the Constant Velocity Model Can Teach Us About Pedestrian Motion
 Prediction", RA-L 2020).
 
@@ -71,7 +71,11 @@ class BivariateGaussian:
         return torch.logaddexp(logit, -logit) - _LOG_2
 
     def log_prob(self, value: Tensor) -> Tensor:
-        """Closed-form log-density of ``value`` (..., 2), by whitening: ``u = dx/sx``, ``v = (dy/sy - rho u) cosh r``."""
+        """Closed-form log-density of ``value`` (..., 2) after whitening.
+
+        With ``u = dx/sx`` and ``v = (dy/sy - rho u) cosh r``:
+        ``log p = -log 2pi - log sx - log sy + log cosh r - (u^2 + v^2) / 2``.
+        """
         standardized = (value - self.mean) * torch.exp(-self.log_sigma)
         u, w = standardized.unbind(-1)
         v = (w - self.correlation * u) * torch.cosh(self.correlation_logit)
@@ -98,7 +102,7 @@ def neighbour_pairs(window_index: Tensor) -> Tensor:
 
 
 class GridPooling(nn.Module):
-    """What an agent sees of its neighbours: a ``grid_size`` × ``grid_size`` grid covering ``neighborhood_m`` square metres.
+    """What an agent sees of its neighbours: a ``grid_size``² grid, side ``neighborhood_m``, centred on it.
 
     A neighbour at offset ``(dx, dy)`` falls in cell ``(floor((dx + N/2) / c), floor((dy + N/2) / c))``
     with ``c = N / G``: cells are half-open, so a neighbour on the grid's lower/left border is
@@ -397,12 +401,13 @@ def best_of_k_errors(
     windows: Sequence[SceneWindow],
     k: int = 20,
     *,
-    batch_size: int = 64,
+    batch_size: int = 8,
     seed: int = 0,
 ) -> BestOfKResult:
     """Agent-weighted per-pedestrian minimum ADE and FDE over ``k`` samples of ``model.sample``.
 
-    Samples come from a generator seeded by ``seed``, so the figure is reproducible.
+    Samples come from a generator seeded by ``seed``, so the figure is reproducible. Batches are
+    small because a sampling batch holds ``k`` copies of every agent.
     """
     if not windows or k < 1:
         raise ValueError(f"best_of_k_errors needs windows and k >= 1, got {len(windows)} windows and k={k}")

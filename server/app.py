@@ -1,4 +1,9 @@
-"""Assembles and runs one aggregation server: store, strategy, service, gRPC, health, metrics."""
+"""Assembles and runs one aggregation server: store, strategy, service, gRPC, health, metrics.
+
+Security is decided here, from the settings: TLS (optionally mutual) on the listening port and
+the vehicle authenticator handed to the transport. ``ServerConfig`` already refused a server
+without TLS or without vehicle authentication unless ``insecure`` was set explicitly.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ import threading
 import time
 from concurrent import futures
 from dataclasses import dataclass
+from pathlib import Path
 
 import grpc
 import torch
@@ -15,6 +21,7 @@ from prometheus_client import start_http_server
 
 from fedvru.common.models import build_model
 from fedvru.proto import federation_pb2_grpc
+from fedvru.server.auth import TokenRegistry, VehicleAuthenticator
 from fedvru.server.config import ServerConfig
 from fedvru.server.service import FederationService
 from fedvru.server.store import StateStore
@@ -52,6 +59,58 @@ def create_service(config: ServerConfig, telemetry: ServerTelemetry) -> Federati
     return FederationService(config, store, strategy, telemetry)
 
 
+def _read_pem(path: Path, what: str) -> bytes:
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise FileNotFoundError(f"cannot read the {what} {path}: {error.strerror}") from None
+    if b"-----BEGIN " not in data:
+        raise ValueError(f"the {what} {path} is not PEM")
+    return data
+
+
+def server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
+    """TLS credentials of the listening port; None (plaintext) only for a server started with ``insecure``."""
+    if config.tls_cert_file is None or config.tls_key_file is None:
+        return None
+    client_ca = (
+        _read_pem(config.tls_client_ca_file, "client CA (tls_client_ca_file)") if config.tls_client_ca_file else None
+    )
+    key = _read_pem(config.tls_key_file, "TLS key (tls_key_file)")
+    chain = _read_pem(config.tls_cert_file, "TLS certificate (tls_cert_file)")
+    # gRPC asks for client certificates only when it requires them, so mutual TLS means "required".
+    return grpc.ssl_server_credentials([(key, chain)], root_certificates=client_ca, require_client_auth=client_ca is not None)
+
+
+def vehicle_authenticator(config: ServerConfig) -> VehicleAuthenticator | None:
+    """None admits anybody: only a server started with ``insecure`` and neither tokens nor mutual TLS."""
+    if not config.authenticates_vehicles:
+        return None
+    tokens = TokenRegistry(config.tokens_file) if config.tokens_file is not None else None
+    return VehicleAuthenticator(tokens, certificates=config.tls_client_ca_file is not None)
+
+
+def _security_summary(config: ServerConfig) -> str:
+    transport = "plaintext (insecure)" if config.tls_cert_file is None else "mutual TLS" if config.tls_client_ca_file else "TLS"
+    methods = [name for name, on in (("tokens", config.tokens_file), ("certificates", config.tls_client_ca_file)) if on]
+    return f"{transport}, vehicles authenticated by {' and '.join(methods) or 'nothing (insecure)'}"
+
+
+def _listen(grpc_server: grpc.Server, address: str, credentials: grpc.ServerCredentials | None) -> int:
+    """Add the listening port; gRPC reports a key that does not fit its certificate only here, and vaguely."""
+    try:
+        if credentials is None:
+            port = grpc_server.add_insecure_port(address)
+        else:
+            port = grpc_server.add_secure_port(address, credentials)
+    except RuntimeError as error:
+        hint = " (with TLS: is tls_key_file the key of tls_cert_file?)" if credentials is not None else ""
+        raise OSError(f"cannot listen on {address}: {error}{hint}") from None
+    if port == 0:
+        raise OSError(f"cannot listen on {address}")
+    return port
+
+
 @dataclass
 class RunningServer:
     """Handles of a started server, for ``stop()`` and for tests that run it in process."""
@@ -80,6 +139,10 @@ class RunningServer:
 
 
 def start_server(config: ServerConfig) -> RunningServer:
+    credentials = server_credentials(config)
+    authenticator = vehicle_authenticator(config)
+    if credentials is None or authenticator is None:
+        log.warning("insecure server (explicitly allowed): %s", _security_summary(config))
     telemetry = ServerTelemetry()
     service = create_service(config, telemetry)
     grpc_server = grpc.server(
@@ -90,12 +153,12 @@ def start_server(config: ServerConfig) -> RunningServer:
             ("grpc.max_send_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.chunk_bytes)),
         ],
     )
-    federation_pb2_grpc.add_FederationServicer_to_server(FederationServicer(service, telemetry), grpc_server)
+    federation_pb2_grpc.add_FederationServicer_to_server(
+        FederationServicer(service, telemetry, authenticator), grpc_server
+    )
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
-    port = grpc_server.add_insecure_port(config.listen_address)
-    if port == 0:
-        raise OSError(f"cannot listen on {config.listen_address}")
+    port = _listen(grpc_server, config.listen_address, credentials)
     grpc_server.start()
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -108,8 +171,9 @@ def start_server(config: ServerConfig) -> RunningServer:
     driver = threading.Thread(target=service.run, args=(stop_event,), name="fedvru-rounds", daemon=True)
     driver.start()
     log.info(
-        "serving %s on port %d (metrics on %s), state in %s, %d/%s rounds done",
-        SERVICE_NAME, port, metrics_port or "-", config.state_dir, service.completed_rounds, config.num_rounds or "inf",
+        "serving %s on port %d (%s; metrics on %s), state in %s, %d/%s rounds done",
+        SERVICE_NAME, port, _security_summary(config), metrics_port or "-", config.state_dir, service.completed_rounds,
+        config.num_rounds or "inf",
     )
     return RunningServer(config, service, telemetry, grpc_server, port, metrics_port, stop_event, driver, metrics_http)
 

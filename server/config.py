@@ -51,6 +51,15 @@ class ServerConfig:
     max_chunk_bytes: int = setting(4 << 20, "largest upload chunk accepted")
     max_update_bytes: int = setting(256 << 20, "largest serialized update accepted")
     grpc_workers: int = setting(64, "gRPC worker threads (each waiting pull holds one)")
+    tls_cert_file: Path | None = setting(None, "server certificate chain (PEM); with tls_key_file it turns on TLS")
+    tls_key_file: Path | None = setting(None, "private key (PEM) of tls_cert_file")
+    tls_client_ca_file: Path | None = setting(
+        None, "CA (PEM) that vehicle certificates must chain to: mutual TLS, a certificate's common name is its vehicle id"
+    )
+    tokens_file: Path | None = setting(
+        None, "file of 'vehicle_id sha256-hex-of-token [revoked]' lines; vehicles send 'authorization: Bearer <token>'"
+    )
+    insecure: bool = setting(False, "explicitly allow plaintext gRPC and unauthenticated vehicles (loopback tests only)")
 
     def __post_init__(self) -> None:
         require(self.num_rounds >= 0, "num_rounds must be >= 0")
@@ -80,6 +89,23 @@ class ServerConfig:
         except json.JSONDecodeError as error:
             raise ValueError(f"model_hparams_json is not valid JSON: {error}") from None
         require(isinstance(hparams, dict), "model_hparams_json must be a JSON object")
+        require((self.tls_cert_file is None) == (self.tls_key_file is None), "tls_cert_file and tls_key_file go together")
+        require(
+            self.tls_client_ca_file is None or self.tls_cert_file is not None, "tls_client_ca_file (mutual TLS) needs TLS"
+        )
+        require(
+            self.insecure or self.tls_cert_file is not None,
+            "TLS is required: set tls_cert_file and tls_key_file (or insecure=true to allow plaintext explicitly)",
+        )
+        require(
+            self.insecure or self.authenticates_vehicles,
+            "vehicle authentication is required: set tokens_file and/or tls_client_ca_file "
+            "(or insecure=true to admit anybody explicitly)",
+        )
+
+    @property
+    def authenticates_vehicles(self) -> bool:
+        return self.tokens_file is not None or self.tls_client_ca_file is not None
 
     @property
     def model_hparams(self) -> dict[str, object]:

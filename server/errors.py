@@ -14,6 +14,7 @@ class ErrorKind(enum.Enum):
     FAILED_PRECONDITION = "failed_precondition"
     PERMISSION_DENIED = "permission_denied"
     RESOURCE_EXHAUSTED = "resource_exhausted"
+    UNAUTHENTICATED = "unauthenticated"
 
 
 class RequestRejected(Exception):

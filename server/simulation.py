@@ -3,6 +3,9 @@
 Each vehicle holds its own non-IID shard (one synthetic domain each, or a slice of a folder of
 ETH/UCY files). Slow vehicles and dropouts can be configured so that stragglers and partial
 participation show in the per-round table and in ``history.json``.
+
+The fleet runs the way real vehicles do, with TLS and a bearer token per vehicle: a development
+PKI (``fedvru.server.devcerts``) is generated into ``OUT/pki`` first, which takes milliseconds.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from tqdm import tqdm
 
+from fedvru.server.devcerts import DevPki, generate_dev_pki, vehicle_ids
 from fedvru.server.service import round_history
 from fedvru.server.store import StateStore
 
@@ -82,9 +86,10 @@ def _free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def _wait_until_serving(address: str, server: subprocess.Popen, log_path: Path) -> None:
+def _wait_until_serving(address: str, ca_file: Path, server: subprocess.Popen, log_path: Path) -> None:
+    """Poll the health service (open without a token, as for orchestrators) over TLS."""
     deadline = time.monotonic() + SERVER_READY_TIMEOUT_S
-    with grpc.insecure_channel(address) as channel:
+    with grpc.secure_channel(address, grpc.ssl_channel_credentials(ca_file.read_bytes())) as channel:
         stub = health_pb2_grpc.HealthStub(channel)
         while time.monotonic() < deadline:
             if server.poll() is not None:
@@ -116,7 +121,7 @@ def format_header() -> str:
     return " ".join(fmt.format(name) for name, fmt in TABLE_COLUMNS)
 
 
-def server_command(plan: SimulationPlan, address: str, metrics_port: int) -> list[str]:
+def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: DevPki) -> list[str]:
     settings = {
         "listen_address": address,
         "metrics_port": metrics_port,
@@ -136,15 +141,20 @@ def server_command(plan: SimulationPlan, address: str, metrics_port: int) -> lis
         "eval_every": plan.eval_every,
         "heartbeat_interval_s": 2.0,
         "max_long_poll_s": 5.0,
+        "tls_cert_file": pki.server_cert_file,
+        "tls_key_file": pki.server_key_file,
+        "tokens_file": pki.tokens_file,
     }
     flags = [f"--{name.replace('_', '-')}={value}" for name, value in settings.items()]
     return [sys.executable, "-m", "fedvru.server", *flags]
 
 
-def client_command(plan: SimulationPlan, index: int, address: str) -> list[str]:
+def client_command(plan: SimulationPlan, index: int, address: str, pki: DevPki) -> list[str]:
     command = [
         sys.executable, "-m", "fedvru.client",
         f"--server-address={address}",
+        f"--tls-ca-file={pki.ca_file}",
+        f"--token-file={pki.vehicles[index].token_file}",
         f"--state-dir={plan.out_dir / 'clients' / f'vehicle-{index}'}",
         f"--shard-index={index}",
         f"--num-shards={plan.clients}",
@@ -168,6 +178,7 @@ def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
         raise FileNotFoundError(f"--data {plan.data} does not exist")
     logs = plan.out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
+    pki = generate_dev_pki(plan.out_dir / "pki", vehicle_ids(plan.clients))
     address = f"127.0.0.1:{_free_port()}"
     metrics_port = _free_port()
     processes: list[subprocess.Popen] = []
@@ -181,12 +192,13 @@ def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
         return process
 
     try:
-        server = spawn(server_command(plan, address, metrics_port), "server")
-        _wait_until_serving(address, server, logs / "server.log")
+        server = spawn(server_command(plan, address, metrics_port, pki), "server")
+        _wait_until_serving(address, pki.ca_file, server, logs / "server.log")
         for index in range(plan.clients):
-            spawn(client_command(plan, index, address), f"vehicle-{index}")
+            spawn(client_command(plan, index, address, pki), f"vehicle-{index}")
         sys.stdout.write(
-            f"fleet of {plan.clients} vehicles on {address}; metrics on http://127.0.0.1:{metrics_port}/metrics; "
+            f"fleet of {plan.clients} vehicles on {address} (TLS, tokens from {pki.ca_file.parent}); "
+            f"metrics on http://127.0.0.1:{metrics_port}/metrics; "
             f"logs in {logs}\n{format_header()}\n"
         )
         store = StateStore(state_dir)

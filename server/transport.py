@@ -3,25 +3,36 @@
 Nothing here decides anything about rounds or models. A request whose bytes do not parse is
 not left to gRPC's generic INTERNAL error: the deserializers are wrapped so that the handler
 answers INVALID_ARGUMENT naming the message type, and counts it.
+
+Every Federation call is authenticated first (before its bytes are looked at): the handler
+wrappers hand the ``authorization`` metadata and the verified client certificate's common name
+to the ``VehicleAuthenticator`` and pass the resulting ``Caller`` to the method, which lets a
+request act only as its own vehicle's client id. Doing it here rather than in a gRPC
+interceptor is deliberate: an interceptor sees neither the TLS peer nor a place to hand the
+identity to the method, and the health service, a servicer of its own, stays open to probes.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import grpc
 from google.protobuf.message import DecodeError
 
 from fedvru.common.codec import ENCODING_BY_NAME, split_bytes
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
+from fedvru.server.auth import ANYBODY, Caller, VehicleAuthenticator
 from fedvru.server.errors import ErrorKind, RequestRejected
 from fedvru.server.service import EvaluationReport, FederationService
 from fedvru.server.store import ClientRecord
 from fedvru.server.strategy import ClientFitSettings
 from fedvru.server.telemetry import ServerTelemetry
+
+log = logging.getLogger(__name__)
 
 STATUS_OF_KIND = {
     ErrorKind.INVALID_ARGUMENT: grpc.StatusCode.INVALID_ARGUMENT,
@@ -30,7 +41,12 @@ STATUS_OF_KIND = {
     ErrorKind.FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
     ErrorKind.PERMISSION_DENIED: grpc.StatusCode.PERMISSION_DENIED,
     ErrorKind.RESOURCE_EXHAUSTED: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    ErrorKind.UNAUTHENTICATED: grpc.StatusCode.UNAUTHENTICATED,
 }
+# Refusals worth a log line: someone presenting bad credentials or acting as another vehicle.
+LOGGED_KINDS = frozenset({ErrorKind.UNAUTHENTICATED, ErrorKind.PERMISSION_DENIED})
+AUTHORIZATION_METADATA = "authorization"
+COMMON_NAME_PROPERTY = "x509_common_name"
 
 UPDATE_KIND_OF_NAME = {
     "delta": tensor_pb2.UPDATE_KIND_DELTA,
@@ -83,16 +99,14 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _rpc(method: F) -> F:
-    """Map RequestRejected to a gRPC status with its message, counting it by method and reason."""
+    """Authenticate, call ``method(self, request, context, caller)``, map RequestRejected to a counted status."""
 
     @functools.wraps(method)
     def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Any:
         try:
-            _check_parsed(request)
-            return method(self, request, context)
+            return method(self, request, context, self._admit(request, context))
         except RequestRejected as error:
-            self._telemetry.requests_rejected.labels(method=method.__name__, reason=error.reason).inc()
-            context.abort(STATUS_OF_KIND[error.kind], error.message)
+            self._refuse(method.__name__, error, context)
 
     return handler  # type: ignore[return-value]
 
@@ -103,19 +117,24 @@ def _streaming_rpc(method: F) -> F:
     @functools.wraps(method)
     def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
         try:
-            _check_parsed(request)
-            yield from method(self, request, context)
+            yield from method(self, request, context, self._admit(request, context))
         except RequestRejected as error:
-            self._telemetry.requests_rejected.labels(method=method.__name__, reason=error.reason).inc()
-            context.abort(STATUS_OF_KIND[error.kind], error.message)
+            self._refuse(method.__name__, error, context)
 
     return handler  # type: ignore[return-value]
 
 
 def assemble_upload(
-    chunks: Iterable[federation_pb2.UpdateChunk | MalformedRequest], *, max_chunk_bytes: int, max_update_bytes: int
-) -> tuple[federation_pb2.UpdateHeader, bytes]:
-    """Reassemble a header chunk followed by data chunks, enforcing the size limits."""
+    chunks: Iterable[federation_pb2.UpdateChunk | MalformedRequest],
+    *,
+    caller: Caller,
+    max_chunk_bytes: int,
+    max_update_bytes: int,
+) -> tuple[str, federation_pb2.UpdateHeader, bytes]:
+    """Reassemble a header chunk followed by data chunks, enforcing the size limits.
+
+    Also returns the client id the caller may upload as, checked on the header before any data is read.
+    """
     iterator = iter(chunks)
     first = next(iterator, None)
     if first is None:
@@ -124,6 +143,7 @@ def assemble_upload(
     if first.WhichOneof("payload") != "header":
         raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "missing_header", "the first upload chunk must be the header")
     header = first.header
+    client_id = caller.client_id(header.client_id)
     if not 0 < header.total_bytes <= max_update_bytes:
         raise RequestRejected(
             ErrorKind.RESOURCE_EXHAUSTED,
@@ -152,7 +172,7 @@ def assemble_upload(
         raise RequestRejected(
             ErrorKind.INVALID_ARGUMENT, "size_mismatch", f"upload ended at {received} of {header.total_bytes} announced bytes"
         )
-    return header, b"".join(parts)
+    return client_id, header, b"".join(parts)
 
 
 def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundConfig:
@@ -170,15 +190,39 @@ def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundCon
 class FederationServicer(federation_pb2_grpc.FederationServicer):
     """The ``fedvru.v1.Federation`` service on top of a FederationService."""
 
-    def __init__(self, service: FederationService, telemetry: ServerTelemetry) -> None:
+    def __init__(
+        self, service: FederationService, telemetry: ServerTelemetry, authenticator: VehicleAuthenticator | None
+    ) -> None:
+        """``authenticator`` None admits anybody as any client (a server started with ``insecure``)."""
         self._service = service
         self._telemetry = telemetry
+        self._authenticator = authenticator
+
+    def _admit(self, request: Any, context: grpc.ServicerContext) -> Caller:
+        """Who is calling; raises RequestRejected for bad credentials, then for unparsable request bytes."""
+        caller = ANYBODY
+        if self._authenticator is not None:
+            authorization = next(
+                (value for key, value in context.invocation_metadata() if key == AUTHORIZATION_METADATA), None
+            )
+            names = context.auth_context().get(COMMON_NAME_PROPERTY, [])
+            caller = self._authenticator.authenticate(authorization, names[0].decode() if names else None)
+        _check_parsed(request)
+        return caller
+
+    def _refuse(self, method_name: str, error: RequestRejected, context: grpc.ServicerContext) -> NoReturn:
+        self._telemetry.requests_rejected.labels(method=method_name, reason=error.reason).inc()
+        if error.kind in LOGGED_KINDS:
+            log.info("refused %s from %s: %s", method_name, context.peer(), error.message)
+        context.abort(STATUS_OF_KIND[error.kind], error.message)
 
     @_rpc
-    def Register(self, request: federation_pb2.RegisterRequest, context: grpc.ServicerContext) -> federation_pb2.RegisterResponse:
+    def Register(
+        self, request: federation_pb2.RegisterRequest, context: grpc.ServicerContext, caller: Caller
+    ) -> federation_pb2.RegisterResponse:
         client_id = self._service.register(
             ClientRecord(
-                client_id=request.client_id,
+                client_id=caller.client_id(request.client_id, registering=True),
                 num_train_examples=request.num_train_examples,
                 num_test_examples=request.num_test_examples,
                 domain=request.domain,
@@ -189,18 +233,24 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
         return federation_pb2.RegisterResponse(client_id=client_id, heartbeat_interval_ms=interval_ms)
 
     @_rpc
-    def Heartbeat(self, request: federation_pb2.HeartbeatRequest, context: grpc.ServicerContext) -> federation_pb2.HeartbeatResponse:
-        self._service.heartbeat(request.client_id)
+    def Heartbeat(
+        self, request: federation_pb2.HeartbeatRequest, context: grpc.ServicerContext, caller: Caller
+    ) -> federation_pb2.HeartbeatResponse:
+        self._service.heartbeat(caller.client_id(request.client_id))
         return federation_pb2.HeartbeatResponse()
 
     @_rpc
-    def Leave(self, request: federation_pb2.LeaveRequest, context: grpc.ServicerContext) -> federation_pb2.LeaveResponse:
-        self._service.leave(request.client_id)
+    def Leave(
+        self, request: federation_pb2.LeaveRequest, context: grpc.ServicerContext, caller: Caller
+    ) -> federation_pb2.LeaveResponse:
+        self._service.leave(caller.client_id(request.client_id))
         return federation_pb2.LeaveResponse()
 
     @_rpc
-    def PullTask(self, request: federation_pb2.PullTaskRequest, context: grpc.ServicerContext) -> federation_pb2.PullTaskResponse:
-        result = self._service.pull_task(request.client_id, request.max_wait_ms / 1000.0, context.is_active)
+    def PullTask(
+        self, request: federation_pb2.PullTaskRequest, context: grpc.ServicerContext, caller: Caller
+    ) -> federation_pb2.PullTaskResponse:
+        result = self._service.pull_task(caller.client_id(request.client_id), request.max_wait_ms / 1000.0, context.is_active)
         response = federation_pb2.PullTaskResponse(
             retry_after_ms=int(result.retry_after_s * 1000), federation_finished=result.finished
         )
@@ -221,9 +271,9 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
 
     @_streaming_rpc
     def DownloadModel(
-        self, request: federation_pb2.DownloadModelRequest, context: grpc.ServicerContext
+        self, request: federation_pb2.DownloadModelRequest, context: grpc.ServicerContext, caller: Caller
     ) -> Iterator[federation_pb2.ModelChunk]:
-        payload = self._service.model_payload(request.client_id, request.version)
+        payload = self._service.model_payload(caller.client_id(request.client_id), request.version)
         offset = 0
         for part in split_bytes(payload, self._service.config.chunk_bytes):
             yield federation_pb2.ModelChunk(version=request.version, offset=offset, total_bytes=len(payload), data=part)
@@ -231,22 +281,22 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
 
     @_rpc
     def UploadUpdate(
-        self, request_iterator: Iterator[federation_pb2.UpdateChunk], context: grpc.ServicerContext
+        self, request_iterator: Iterator[federation_pb2.UpdateChunk], context: grpc.ServicerContext, caller: Caller
     ) -> federation_pb2.UploadResponse:
         config = self._service.config
-        header, payload = assemble_upload(
-            request_iterator, max_chunk_bytes=config.max_chunk_bytes, max_update_bytes=config.max_update_bytes
+        client_id, header, payload = assemble_upload(
+            request_iterator, caller=caller, max_chunk_bytes=config.max_chunk_bytes, max_update_bytes=config.max_update_bytes
         )
-        self._service.submit_update(header.client_id, header.task_id, payload)
+        self._service.submit_update(client_id, header.task_id, payload)
         return federation_pb2.UploadResponse(accepted=True, detail=f"task {header.task_id} accepted")
 
     @_rpc
     def ReportEvaluation(
-        self, request: federation_pb2.EvaluationReport, context: grpc.ServicerContext
+        self, request: federation_pb2.EvaluationReport, context: grpc.ServicerContext, caller: Caller
     ) -> federation_pb2.EvaluationAck:
         self._service.report_evaluation(
             EvaluationReport(
-                client_id=request.client_id,
+                client_id=caller.client_id(request.client_id),
                 task_id=request.task_id,
                 round=request.round,
                 num_examples=request.num_examples,

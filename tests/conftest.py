@@ -22,8 +22,10 @@ from fedvru.server.config import ServerConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
-# Small, fast defaults for tests; each test overrides what it is about.
+# Small, fast defaults for tests; each test overrides what it is about. Plaintext and open to
+# anybody on loopback, explicitly; tests/test_security.py covers TLS and authentication.
 TEST_SERVER_SETTINGS: dict[str, object] = {
+    "insecure": True,
     "listen_address": "127.0.0.1:0",
     "metrics_port": 0,
     "num_rounds": 0,
@@ -96,8 +98,9 @@ def make_server(tmp_path: Path) -> Iterator[Callable[..., RunningServer]]:
 class RawClient:
     """A test client speaking the protocol directly, so tests can send anything."""
 
-    def __init__(self, port: int) -> None:
-        self.channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    def __init__(self, port: int, credentials: grpc.ChannelCredentials | None = None) -> None:
+        address = f"127.0.0.1:{port}"
+        self.channel = grpc.insecure_channel(address) if credentials is None else grpc.secure_channel(address, credentials)
         self.stub = federation_pb2_grpc.FederationStub(self.channel)
         self.client_id = ""
 
@@ -174,11 +177,12 @@ def update_message(
 
 
 @pytest.fixture
-def raw_client() -> Iterator[Callable[[int], RawClient]]:
+def raw_client() -> Iterator[Callable[..., RawClient]]:
+    """RawClient(port) is plaintext; pass channel credentials for a TLS server."""
     clients: list[RawClient] = []
 
-    def factory(port: int) -> RawClient:
-        client = RawClient(port)
+    def factory(port: int, credentials: grpc.ChannelCredentials | None = None) -> RawClient:
+        client = RawClient(port, credentials)
         clients.append(client)
         return client
 

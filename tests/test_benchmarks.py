@@ -30,5 +30,8 @@ def test_round_overhead_quick(tmp_path: Path) -> None:
         assert entry["bytes_up_per_round"] > 0 and entry["bytes_down_per_round"] > 0
         for timing in ("round_ms", "fit_ms", "compute_max_ms", "end_to_end_max_ms"):
             assert entry[timing]["median"] > 0, timing
+        # the server's own telemetry, over the measured rounds only: 3 clients x 2 rounds, 2 closes
+        assert entry["update_processing"]["count"] == 6 and entry["update_processing"]["mean_ms"] > 0
+        assert entry["round_close"]["count"] == 2 and entry["round_close"]["mean_ms"] > 0
     assert report["machine"]["cpu_count"] >= 1 and report["command"]
     assert "overhead_a" in result.stdout

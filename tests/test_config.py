@@ -20,7 +20,7 @@ def test_layers_override_in_order(tmp_path: Path) -> None:
     config = load_config(
         ServerConfig,
         file_values=file_values,
-        environ={"FEDVRU_NUM_ROUNDS": "7", "FEDVRU_SEED": "4"},
+        environ={"FEDVRU_NUM_ROUNDS": "7", "FEDVRU_SEED": "4", "FEDVRU_INSECURE": "true"},
         flag_values={"seed": "9", "state_dir": None},
     )
     assert config.round_timeout_s == 12.5  # file
@@ -52,9 +52,12 @@ def test_errors_name_the_setting(tmp_path: Path) -> None:
 
 
 def test_booleans_optionals_and_paths() -> None:
-    config = load_config(ClientConfig, environ={"FEDVRU_DATA_PATH": "/data/eth"}, flag_values={"dataset": "ethucy"})
-    assert config.data_path == Path("/data/eth")
-    assert load_config(ClientConfig, environ={"FEDVRU_DATA_PATH": "none"}).data_path is None
+    plaintext = {"FEDVRU_INSECURE": "yes"}
+    config = load_config(
+        ClientConfig, environ={**plaintext, "FEDVRU_DATA_PATH": "/data/eth"}, flag_values={"dataset": "ethucy"}
+    )
+    assert config.data_path == Path("/data/eth") and config.insecure
+    assert load_config(ClientConfig, environ={**plaintext, "FEDVRU_DATA_PATH": "none"}).data_path is None
 
 
 def test_every_setting_has_a_documented_flag() -> None:

@@ -35,6 +35,7 @@ def test_simulate_runs_a_fleet_and_ade_falls(tmp_path: Path) -> None:
         assert entry["selected"] == 3 and entry["completed"] == 3 and entry["bytes_up"] > 0
     assert history[-1]["ade"] < history[0]["ade"]
     assert "train_loss" in result.stdout and "history.json" in result.stdout
+    assert "TLS, vehicles authenticated by tokens" in (out / "logs" / "server.log").read_text()
 
 
 def _server_args(state_dir: Path, port: int) -> list[str]:
@@ -42,7 +43,7 @@ def _server_args(state_dir: Path, port: int) -> list[str]:
         "fedvru.server", f"--state-dir={state_dir}", f"--listen-address=127.0.0.1:{port}", "--num-rounds=4",
         "--min-available-clients=2", "--min-fit-clients=2", "--min-fit-results=1", "--round-timeout-s=6",
         "--eval-every=0", "--metrics-port=0", "--heartbeat-interval-s=1", "--max-long-poll-s=2",
-        '--model-hparams-json={"hidden_dim": 16, "embedding_dim": 8}',
+        '--model-hparams-json={"hidden_dim": 16, "embedding_dim": 8}', "--insecure",
     ]
 
 
@@ -50,7 +51,7 @@ def _client_args(tmp_path: Path, port: int, index: int, dropout: float) -> list[
     return [
         "fedvru.client", f"--server-address=127.0.0.1:{port}", f"--state-dir={tmp_path / f'vehicle-{index}'}",
         f"--shard-index={index}", "--num-shards=2", f"--dropout-probability={dropout}", "--long-poll-s=2",
-        "--initial-backoff-s=0.2", "--max-backoff-s=1",
+        "--initial-backoff-s=0.2", "--max-backoff-s=1", "--insecure",
     ]
 
 

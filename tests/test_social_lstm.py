@@ -150,9 +150,9 @@ def test_nll_and_its_gradient_stay_finite_for_extreme_head_outputs() -> None:
 
 
 def test_samples_follow_the_gaussian() -> None:
-    gaussian = BivariateGaussian(
-        torch.tensor([1.0, -2.0]).expand(20_000, 2), torch.tensor([-1.0, 0.5]).expand(20_000, 2), torch.full((20_000,), 0.8)
-    )
+    count = 20_000
+    mean, log_sigma = torch.tensor([1.0, -2.0]).expand(count, 2), torch.tensor([-1.0, 0.5]).expand(count, 2)
+    gaussian = BivariateGaussian(mean, log_sigma, torch.full((count,), 0.8))
     draws = gaussian.sample(torch.Generator().manual_seed(0)).double().numpy()
     sx, sy, rho = math.exp(-1.0), math.exp(0.5), math.tanh(0.8)
     np.testing.assert_allclose(draws.mean(0), [1.0, -2.0], atol=0.03)

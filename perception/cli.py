@@ -1,0 +1,93 @@
+"""Detect, track and turn into trajectories what a camera saw (video, camera, images or det.txt).
+
+``fedvru perceive`` runs the on-vehicle chain of ``fedvru.perception.pipeline`` once and writes,
+into ``--out``: ``tracks.csv`` (``frame,track_id,x1,y1,x2,y2,score,label``, boxes in pixels,
+label = the track's majority vote, pedestrian or cyclist), ``trajectories.txt`` (ETH/UCY layout
+``frame trajectory_id x y`` at 2.5 Hz, frame = 10 × the 0.4 s step), ``summary.json`` (counts,
+frame rates, units) and the annotated preview (``preview.mp4`` or ``preview/NNNNNN.png``).
+The ETH/UCY layout has no header, so the units are stated in summary.json and on stdout:
+metres with ``--homography`` or ``--metres-per-pixel``, image pixels otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import get_args
+
+from fedvru.perception.detection import Backend, DetectorKind, DetectorSpec
+from fedvru.perception.pipeline import (
+    PERCEPTION_SORT_CONFIG,
+    PREVIEW_MODES,
+    SOURCE_KINDS,
+    VRU_LABELS,
+    PerceptionConfig,
+    detector_spec,
+    load_calibration,
+    open_source,
+    perceive_to_directory,
+)
+from fedvru.perception.sort import SortConfig
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sources = parser.add_mutually_exclusive_group(required=True)
+    sources.add_argument("--video", type=Path, help="video file")
+    sources.add_argument("--camera", type=int, metavar="INDEX", help="camera index (Ctrl-C ends the run, keeping its output)")
+    sources.add_argument("--images", type=Path, metavar="DIR", help="folder of images in file-name order (needs --fps)")
+    sources.add_argument("--det", type=Path, metavar="DET_TXT", help="MOTChallenge det.txt to replay (needs --fps)")
+    parser.add_argument("--out", type=Path, required=True, help="folder for the tracks, trajectories, summary, preview")
+
+    detector = parser.add_argument_group("detector")
+    detector.add_argument("--model", type=Path, help="YOLO11 .onnx export, or a Darknet .cfg (with --weights)")
+    detector.add_argument("--weights", type=Path, help="the Darknet .weights beside --model's .cfg")
+    detector.add_argument("--detector", choices=get_args(DetectorKind), help="detector kind (default: from --model's suffix)")
+    detector.add_argument("--input-size", type=int, dest="input_size_px", metavar="PX", help="network input side")
+    detector.add_argument(
+        "--confidence", type=float, default=DetectorSpec.confidence_threshold, help="detection threshold (default: %(default)s)"
+    )
+    detector.add_argument("--backend", choices=get_args(Backend), default="opencv", help="runtime of an ONNX model")
+
+    world = parser.add_mutually_exclusive_group()
+    world.add_argument("--homography", type=Path, help="image→world homography (ETH/UCY H.txt layout): metres")
+    world.add_argument("--metres-per-pixel", type=float, help="scale of a top-down camera, instead of a homography")
+
+    run = parser.add_argument_group("run")
+    run.add_argument("--fps", type=float, help="frame rate of the source (needed for --images, --det; overrides a video's)")
+    run.add_argument("--max-frames", type=int, help="stop after this many frames")
+    run.add_argument("--classes", nargs="+", choices=VRU_LABELS, default=list(VRU_LABELS), help="track labels to keep")
+    run.add_argument("--preview", choices=PREVIEW_MODES, default="video", help="annotated preview (default: %(default)s)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    sort = parser.add_argument_group("SORT (defaults for trajectories: tracks coast up to 30 frames)")
+    defaults = PERCEPTION_SORT_CONFIG
+    sort.add_argument("--max-age", type=int, default=defaults.max_age, help="frames a track may coast unmatched")
+    sort.add_argument("--min-hits", type=int, default=defaults.min_hits, help="matches before a track is reported")
+    sort.add_argument("--iou-threshold", type=float, default=defaults.iou_threshold, help="minimum IoU of a match")
+
+
+def run(args: argparse.Namespace) -> int:
+    kind = next(kind for kind in SOURCE_KINDS if getattr(args, kind) is not None)  # the flags are named by kind
+    spec = detector_spec(args.model, args.weights, args.detector, args.input_size_px, args.confidence, args.backend)
+    source = open_source(kind, getattr(args, kind), spec, args.fps)
+    calibration = load_calibration(args.homography, args.metres_per_pixel)
+    config = PerceptionConfig(
+        sort=SortConfig(max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold),
+        classes=tuple(args.classes),
+        max_frames=args.max_frames,
+    )
+    result, paths = perceive_to_directory(
+        source, calibration, args.out, config, args.preview, progress=not args.no_progress
+    )
+    summary = result.summary()
+    sys.stdout.write(
+        f"{summary['frames']} frames in {summary['elapsed_s']} s ({summary['chain_fps']} frames/s through the chain): "
+        f"{summary['tracks']} tracks ({summary['cyclist_tracks']} cyclists), {summary['trajectories']} trajectories, "
+        f"{summary['windows']} windows; positions in {summary['units']}"
+        + ("" if calibration.units == "m" else " (no --homography or --metres-per-pixel)")
+        + "\n"
+    )
+    for path in paths.values():
+        sys.stdout.write(f"wrote {path}\n")
+    return 0

@@ -1,0 +1,293 @@
+"""The perception chain end to end: every source kind, `fedvru perceive`, and the client's provider."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import datasets_root, models_root
+
+from fedvru.client.cli import dataset_provider
+from fedvru.client.config import ClientConfig
+from fedvru.common.cli import main
+from fedvru.common.config import ConfigError, load_config
+from fedvru.common.ethucy import read_ethucy_file, windows_from_rows
+from fedvru.common.synthetic import simulate_crowd
+from fedvru.common.windows import SEQ_LEN
+from fedvru.perception.detection import COCO_BICYCLE, COCO_PERSON, CYCLIST, PEDESTRIAN, Detections
+from fedvru.perception.emulation import EmulatorConfig, emulate_from_boxes
+from fedvru.perception.pipeline import (
+    PIXELS,
+    TRACKS_CSV_HEADER,
+    EmulatedSource,
+    PerceptionConfig,
+    PerceptionProvider,
+    SourceFrame,
+    detector_spec,
+    emulated_world_source,
+    load_calibration,
+    run_perception,
+)
+from fedvru.perception.trajectories import fit_homography, image_to_world, read_homography
+
+PETS09_VIDEO = datasets_root() / "pets09_vtest" / "vtest.avi"
+YOLO_FASTEST = models_root() / "yolo-fastest-1.1"
+PETS09_FRAMES = 120  # 12 s at 10 frames/s: long enough for windows (8 s), short enough for a ~10 s test
+IMAGE_FRAMES = 12
+TOP_DOWN_40_PX_PER_M = np.array([[0.025, 0.0, 0.0], [0.0, 0.025, 0.0], [0.0, 0.0, 1.0]])
+
+
+def darknet_flags() -> list[str]:
+    cfg, weights = YOLO_FASTEST / "yolo-fastest-1.1-xl.cfg", YOLO_FASTEST / "yolo-fastest-1.1-xl.weights"
+    if not (cfg.is_file() and weights.is_file() and PETS09_VIDEO.is_file()):
+        pytest.skip(f"PETS09 video ({PETS09_VIDEO}) or YOLO-Fastest XL ({cfg}) absent: set FEDVRU_DATASETS/MODELS")
+    return ["--model", str(cfg), "--weights", str(weights)]
+
+
+def read_tracks_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        assert tuple(reader.fieldnames or ()) == TRACKS_CSV_HEADER
+        return list(reader)
+
+
+@pytest.fixture(scope="module")
+def pets09_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`fedvru perceive` on the first PETS09 frames with the real Darknet model, once for the module."""
+    flags = darknet_flags()
+    out = tmp_path_factory.mktemp("pets09")
+    argv = ["perceive", "--video", str(PETS09_VIDEO), *flags, "--max-frames", str(PETS09_FRAMES), "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 0
+    return out
+
+
+def test_perceive_on_the_pets09_video_writes_tracks_trajectories_and_preview(pets09_run: Path) -> None:
+    tracks = read_tracks_csv(pets09_run / "tracks.csv")
+    assert max(int(row["frame"]) for row in tracks) == PETS09_FRAMES
+    assert {row["label"] for row in tracks} <= {PEDESTRIAN, CYCLIST}
+    assert all(float(row["x2"]) > float(row["x1"]) and float(row["y2"]) > float(row["y1"]) for row in tracks)
+    assert all(float(row["score"]) > 0.4 for row in tracks)  # the detector's threshold
+    rows = read_ethucy_file(pets09_run / "trajectories.txt")
+    assert (rows[:, 0] % 10 == 0).all()  # ETH/UCY numbering: 2.5 Hz instants as frames 10 apart
+    assert len(windows_from_rows(rows, "vtest")) > 0
+    summary = json.loads((pets09_run / "summary.json").read_text())
+    assert summary["units"] == "pixels" and summary["frames"] == PETS09_FRAMES and summary["windows"] > 0
+    assert summary["tracks"] >= 4  # PETS09 S2.L1 has 4-8 walkers in view in its first seconds
+    preview = cv2.VideoCapture(str(pets09_run / "preview.mp4"))
+    assert preview.isOpened() and int(preview.get(cv2.CAP_PROP_FRAME_COUNT)) == PETS09_FRAMES
+    preview.release()
+
+
+def test_image_folder_gives_the_same_tracks_as_the_video(pets09_run: Path, tmp_path: Path) -> None:
+    """PNG is lossless, so the folder holds the decoded video frames and SORT, being online, must
+    report the video run's boxes frame for frame."""
+    flags = darknet_flags()
+    images = tmp_path / "frames"
+    images.mkdir()
+    capture = cv2.VideoCapture(str(PETS09_VIDEO))
+    for index in range(1, IMAGE_FRAMES + 1):
+        ok, image = capture.read()
+        assert ok and cv2.imwrite(str(images / f"{index:04d}.png"), image)
+    capture.release()
+    out = tmp_path / "out"
+    argv = ["perceive", "--images", str(images), *flags, "--fps", "10", "--preview", "frames", "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 0
+    from_images = read_tracks_csv(out / "tracks.csv")
+    from_video = [row for row in read_tracks_csv(pets09_run / "tracks.csv") if int(row["frame"]) <= IMAGE_FRAMES]
+    assert len(from_images) > 0
+    assert [{**row, "label": ""} for row in from_images] == [{**row, "label": ""} for row in from_video]
+    assert sorted(path.name for path in (out / "preview").iterdir())[0] == "000001.png"
+    assert len(list((out / "preview").iterdir())) == IMAGE_FRAMES
+
+
+def test_mot_replay_with_a_fitted_homography_lands_on_the_world_truth(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sequence = datasets_root() / "mot15" / "TUD-Stadtmitte"
+    if not (sequence / "det.txt").is_file() or not (sequence / "gt.txt").is_file():
+        pytest.skip(f"MOT15 TUD-Stadtmitte not found at {sequence} (set FEDVRU_DATASETS)")
+    gt = np.loadtxt(sequence / "gt.txt", delimiter=",")
+    bottom_centres_px = np.column_stack((gt[:, 2] + gt[:, 4] / 2, gt[:, 3] + gt[:, 5]))
+    homography_path = tmp_path / "H.txt"
+    np.savetxt(homography_path, fit_homography(bottom_centres_px, gt[:, 7:9]))
+    out = tmp_path / "out"
+    argv = ["perceive", "--det", str(sequence / "det.txt"), "--fps", "25", "--homography", str(homography_path)]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 0
+    assert "positions in metres" in capsys.readouterr().out
+    assert not (out / "preview.mp4").exists()  # a det.txt has no pixels to draw on
+    rows = read_ethucy_file(out / "trajectories.txt")
+    assert len(np.unique(rows[:, 1])) >= 5  # TUD-Stadtmitte: 10 people, 7 s
+    # At 25 frames/s the trajectory frame 10 k (t = 0.4 k s) is camera frame 10 k, so gt frame 10 k.
+    errors_m = [
+        np.hypot(*(gt[gt[:, 0] == frame, 7:9] - xy).T).min() for frame, _, *xy in rows if (gt[:, 0] == frame).any()
+    ]
+    # The homography reproduces the annotation to ~6 cm, but Faster R-CNN's box bottoms sit ~7 px
+    # from the annotated ones, ~0.6 m at this grazing view; a unit, axis or time slip costs metres.
+    assert np.median(errors_m) < 0.8
+
+
+def ethucy_scene(name: str, homography: str, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``num_frames`` video frames of one ETH/UCY recording and its homography."""
+    root = datasets_root() / "eth_ucy"
+    path, homography_path = root / "raw" / "all_data" / f"{name}.txt", root / "homography" / f"{homography}_H.txt"
+    if not (path.is_file() and homography_path.is_file()):
+        pytest.skip(f"ETH/UCY {name} or its homography not found under {root} (set FEDVRU_DATASETS)")
+    rows = read_ethucy_file(path)
+    return rows[rows[:, 0] < rows[:, 0].min() + num_frames], read_homography(homography_path)
+
+
+def test_emulated_ethucy_shard_runs_the_chain_into_windows() -> None:
+    """What a simulated vehicle does with its shard: annotations → detections → SORT → trajectories."""
+    rows, world_from_image = ethucy_scene("crowds_zara01", "zara01", num_frames=1500)  # 60 s
+    source, calibration = emulated_world_source(rows, world_from_image, "zara01")
+    result = run_perception(source, calibration, progress=False)
+    truth = windows_from_rows(rows, "zara01")
+    windows = result.windows()
+    assert len(windows) >= 0.8 * len(truth)
+    assert all(window.agent_labels == (PEDESTRIAN,) * window.num_agents for window in windows)
+    trajectory_rows = result.trajectory_rows
+    errors_m = [np.hypot(*(rows[rows[:, 0] == frame, 2:4] - xy).T).min() for frame, _, *xy in trajectory_rows]
+    assert np.median(errors_m) < 0.1  # 2 px of emulated noise at ~42 px/m, then smoothed
+
+
+def crowd_det_txt(tmp_path: Path) -> tuple[Path, Path]:
+    """A det.txt of a simulated 60 s plaza crowd seen by a 10 frames/s camera, and its H.txt."""
+    rows = simulate_crowd("plaza", 60.0, seed=3)
+    rows[:, 0] *= 0.4  # 2.5 Hz frames 10 apart → 10 frames/s frames 4 apart
+    source, calibration = emulated_world_source(rows, TOP_DOWN_40_PX_PER_M, "plaza", camera_fps=10.0)
+    lines = [
+        f"{item.frame + 1},-1,{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{score:.3f},-1,-1,-1\n"  # 1-based frames
+        for item in source.frames()
+        for (x1, y1, x2, y2), score in zip(item.detections.boxes_xyxy.tolist(), item.detections.scores.tolist())
+    ]
+    det_path, homography_path = tmp_path / "plaza" / "det.txt", tmp_path / "H.txt"
+    det_path.parent.mkdir()
+    det_path.write_text("".join(lines))
+    np.savetxt(homography_path, calibration.world_from_image)
+    return det_path, homography_path
+
+
+def test_client_dataset_provider_trains_on_what_the_camera_saw(tmp_path: Path) -> None:
+    det_path, homography_path = crowd_det_txt(tmp_path)
+    settings = {
+        "dataset": "perception",
+        "perception_source_kind": "det",
+        "perception_source": str(det_path),
+        "perception_fps": "10",
+        "perception_homography": str(homography_path),
+        "perception_keep_files": True,
+        "state_dir": str(tmp_path / "vehicle"),
+        "insecure": True,  # no server is contacted here
+    }
+    config = load_config(ClientConfig, environ={}, flag_values=settings)
+    provider = dataset_provider(config)
+    assert isinstance(provider, PerceptionProvider) and provider.domain == "plaza"
+    train, test = provider.train_windows(), provider.test_windows()
+    assert len(train) > len(test) > 0
+    assert max(w.start_frame for w in train) < min(w.start_frame for w in test)  # split by time, train first
+    assert all(w.positions_m.shape[1] == SEQ_LEN and w.agent_labels is not None for w in train + test)
+    kept = tmp_path / "vehicle" / "perception"
+    assert len(read_ethucy_file(kept / "trajectories.txt")) > 0 and (kept / "tracks.csv").is_file()
+    assert provider.train_windows() is train  # the chain ran once
+
+
+def test_client_refuses_uncalibrated_or_unending_perception() -> None:
+    base = {"dataset": "perception", "perception_source": "0", "insecure": True}
+    with pytest.raises(ConfigError, match="perception_homography or perception_metres_per_pixel"):
+        load_config(ClientConfig, environ={}, flag_values=base)
+    camera = {**base, "perception_source_kind": "camera", "perception_metres_per_pixel": "0.05"}
+    with pytest.raises(ConfigError, match="perception_max_frames"):
+        load_config(ClientConfig, environ={}, flag_values=camera)
+
+
+def rider_and_walker_boxes(num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """(frame, agent, x1, y1, x2, y2) rows: agent 1 rides bicycle 2, agent 3 walks alone."""
+    rows = []
+    for frame in range(num_frames):
+        x = 4.0 * frame
+        rows += [(frame, 1, 110 + x, 40, 150 + x, 140), (frame, 2, 100 + x, 100, 180 + x, 160)]
+        rows += [(frame, 3, 500 - x, 150, 530 - x, 230)]
+    return np.array(rows, dtype=np.float64), np.tile([COCO_PERSON, COCO_BICYCLE, COCO_PERSON], num_frames)
+
+
+def test_cyclists_are_voted_per_track_and_classes_filter_them(tmp_path: Path) -> None:
+    rows, class_ids = rider_and_walker_boxes(num_frames=60)
+    emulated = emulate_from_boxes(rows, 640, 480, EmulatorConfig(false_positives_per_frame=0.0), class_ids=class_ids)
+    source = EmulatedSource(emulated, fps=10.0, name="street")
+    both = run_perception(source, PIXELS, progress=False)
+    assert sorted(both.labels_by_track.values()) == [CYCLIST, PEDESTRIAN]  # the bicycle is no track of its own
+    cyclists = run_perception(source, PIXELS, PerceptionConfig(classes=(CYCLIST,)), progress=False)
+    assert list(cyclists.labels_by_track.values()) == [CYCLIST]
+    assert {box.track_id for box in cyclists.boxes} == set(cyclists.labels_by_track)
+    assert set(cyclists.trajectory_labels.values()) == {CYCLIST} and cyclists.trajectory_labels
+    with pytest.raises(ValueError, match="consecutive"):
+        EmulatedSource({0: emulated[0], 2: emulated[2]}, fps=10.0, name="gappy")
+
+
+class InterruptedCamera:
+    """A live source whose user presses Ctrl-C after ``frames_before`` frames of one walker."""
+
+    name, fps, frame_count, live = "camera0", 10.0, None, True
+
+    def __init__(self, frames_before: int) -> None:
+        self.frames_before = frames_before
+
+    def frames(self) -> Iterator[SourceFrame]:
+        for frame in range(1, self.frames_before + 1):
+            box = [[100.0 + 2 * frame, 100.0, 130.0 + 2 * frame, 180.0]]
+            yield SourceFrame(frame, Detections(box, [0.9], [COCO_PERSON]))
+        raise KeyboardInterrupt
+
+
+def test_interrupting_a_camera_keeps_what_it_saw() -> None:
+    result = run_perception(InterruptedCamera(frames_before=30), PIXELS, progress=False)
+    assert result.interrupted and result.num_frames == 30 and len(result.labels_by_track) == 1
+    assert len(result.trajectory_rows) > 0
+
+
+def test_missing_files_and_missing_settings_are_clear_errors(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    out = str(tmp_path / "out")
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"")
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "0001.png"), np.zeros((48, 64, 3), np.uint8))
+    cases = [
+        (["--video", str(video), "--model", str(tmp_path / "absent.cfg"), "--weights", str(tmp_path / "absent.weights")],
+         "Darknet cfg not found"),
+        (["--video", str(tmp_path / "absent.avi"), "--detector", "hog"], "video file not found"),
+        (["--video", str(video), "--detector", "hog"], "cannot open video"),
+        (["--video", str(video)], "needs a detector"),
+        (["--det", str(tmp_path / "det.txt"), "--fps", "10"], "detection file not found"),
+        (["--images", str(tmp_path), "--detector", "hog"], "no images"),
+        (["--images", str(images), "--detector", "hog"], "has no frame rate of its own"),
+    ]
+    for flags, message in cases:
+        caplog.clear()
+        with caplog.at_level(logging.ERROR):
+            assert main(["perceive", *flags, "--out", out, "--no-progress"]) == 2
+        assert message in caplog.text, flags
+
+
+def test_detector_and_calibration_are_named_the_way_the_cli_takes_them(tmp_path: Path) -> None:
+    assert detector_spec(None) is None  # a det.txt replay
+    assert detector_spec(tmp_path / "yolo11n.onnx").kind == "onnx"
+    darknet = detector_spec(tmp_path / "x.cfg", tmp_path / "x.weights", input_size_px=416)
+    assert darknet is not None and darknet.kind == "darknet" and darknet.input_size_px == 416
+    assert (darknet.config_path, darknet.model_path) == (tmp_path / "x.cfg", tmp_path / "x.weights")
+    with pytest.raises(ValueError, match="needs its .weights"):
+        detector_spec(tmp_path / "model.cfg")
+    with pytest.raises(ValueError, match="cannot tell the detector"):
+        detector_spec(tmp_path / "model.pt")
+    top_down = load_calibration(None, 0.05)
+    assert top_down.units == "m"
+    np.testing.assert_allclose(image_to_world(np.array([[20.0, 40.0]]), top_down.world_from_image), [[1.0, -2.0]])
+    assert load_calibration(None, None) is PIXELS
+    with pytest.raises(ValueError, match="not both"):
+        load_calibration(tmp_path / "H.txt", 0.05)
