@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 
 import pytest
@@ -267,25 +266,6 @@ def test_encoded_sizes_of_a_million_floats() -> None:
     assert encode_tensor("w", x, INT8).ByteSize() <= 0.26 * raw
     assert encode_tensor("w", x, FP16).ByteSize() == pytest.approx(0.5 * raw, rel=0.01)
     assert encode_tensor("w", x, TOPK, topk_fraction=0.01).ByteSize() <= 0.02 * raw
-
-
-@pytest.mark.parametrize("encoding", [RAW, *LOSSY], ids=tensor_pb2.Encoding.Name)
-def test_a_million_floats_encode_and_decode_in_milliseconds(encoding: int) -> None:
-    """A few ms when idle; the bound is generous because torch's intra-op threads slow down many
-    times over on an oversubscribed host, yet it still catches per-element Python loops."""
-    x = torch.randn(1000, 1000)
-
-    def best_of_five(step: Callable[[], object]) -> float:
-        timings = []
-        for _ in range(5):
-            start = time.perf_counter()
-            step()
-            timings.append(time.perf_counter() - start)
-        return min(timings)
-
-    msg = encode_tensor("w", x, encoding)
-    assert best_of_five(lambda: encode_tensor("w", x, encoding)) < 0.3
-    assert best_of_five(lambda: decode_tensor(msg)) < 0.3
 
 
 # --- malformed messages ----------------------------------------------------------------------

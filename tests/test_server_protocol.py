@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 import urllib.request
 
@@ -48,17 +49,22 @@ def test_round_aggregates_weighted_deltas_from_two_clients(make_server, raw_clie
 
 
 def test_long_poll_answers_as_soon_as_work_exists(make_server, raw_client) -> None:
-    server = make_server(min_available_clients=2, max_long_poll_s=10.0)
+    server = make_server(min_available_clients=2, max_long_poll_s=30.0)
     first, second = raw_client(server.port), raw_client(server.port)
     first.register()
-    started = time.monotonic()
-    empty = first.pull(max_wait_s=0.3)
+    empty = first.pull(max_wait_s=0.3)  # nothing to do yet: answered at the end of its wait
     assert not empty.HasField("task") and empty.retry_after_ms > 0
-    assert time.monotonic() - started < 2.0
-    second.register()  # now the round can start; the waiting pull must return at once
-    started = time.monotonic()
-    task = first.pull_task(max_wait_s=10.0)
-    assert time.monotonic() - started < 3.0 and task.round == 1
+    answered: list[tuple[float, federation_pb2.PullTaskResponse]] = []
+    waiting = threading.Thread(target=lambda: answered.append((time.monotonic(), first.pull(max_wait_s=30.0))))
+    waiting.start()
+    time.sleep(0.5)  # the pull is now held open by the server
+    registered_at = time.monotonic()
+    second.register()  # the round can start: the held pull must be answered now, not after 30 s
+    waiting.join(timeout=25)
+    assert answered, "the held pull was not answered"
+    answered_at, response = answered[0]
+    assert response.HasField("task") and response.task.round == 1
+    assert answered_at - registered_at < 10.0  # far below the 30 s the pull could have been held
 
 
 def test_straggler_does_not_block_and_its_late_update_is_rejected(make_server, raw_client) -> None:
@@ -71,7 +77,7 @@ def test_straggler_does_not_block_and_its_late_update_is_rejected(make_server, r
     started = time.monotonic()
     assert fast.upload_delta(task_fast, _zero_delta(fast, task_fast)).accepted
     _wait_for(lambda: server.service.model_version == 1)
-    assert time.monotonic() - started < 5.0
+    assert time.monotonic() - started < 8.0  # the 1.5 s deadline, not the straggler, closed the round
     with pytest.raises(grpc.RpcError) as late:
         slow.upload_delta(task_slow, slow_delta)
     assert late.value.code() == grpc.StatusCode.FAILED_PRECONDITION

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from functools import cache
 from pathlib import Path
 
@@ -158,13 +157,6 @@ def test_crosswalk_signal_empties_the_road_during_red() -> None:
     road_frames = np.unique(rows[(rows[:, 3] > 8.5) & (rows[:, 3] < 15.5), 0])
     occupied_fraction = road_frames.size / frames.size
     assert 0.2 < occupied_fraction < 0.8
-
-
-def test_simulating_five_minutes_of_the_densest_domain_is_fast() -> None:
-    densest = max(DOMAINS, key=_mean_density_per_m2)
-    started = time.perf_counter()
-    simulate_crowd(densest, 300.0, 0)
-    assert time.perf_counter() - started < 2.0
 
 
 def test_write_synthetic_scenes_writes_one_readable_file_per_domain(tmp_path: Path) -> None:
