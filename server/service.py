@@ -532,8 +532,10 @@ class FederationService:
             self._telemetry.stragglers.inc(unfinished)
         self._telemetry.round_duration.observe(now - record.started_unix)
         self._telemetry.clients_selected.set(0)
+        discard = threading.Thread(target=self._store.discard_update_files, args=(record,), name="fedvru-discard")
         if accepted < self.config.min_fit_results:
             self._store.close_round(record, PHASE_FAILED)
+            discard.start()
             self._telemetry.rounds_failed.inc()
             self._open = None
             log.warning(
@@ -547,6 +549,7 @@ class FederationService:
         snapshot, payload = self._store.commit_round(
             record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
         )
+        discard.start()  # off the critical path; a crash before it is swept at start-up
         self._install_model(snapshot, payload)
         version = snapshot.version
         self._telemetry.rounds_completed.inc()

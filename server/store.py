@@ -2,11 +2,12 @@
 
 The server process keeps nothing that matters only in memory: model versions (with hashes),
 the round counter, strategy state and the journal of accepted updates are all here, so a
-``kill -9`` at any moment loses nothing that was acknowledged. Accepted updates are journaled
-as the bytes the client sent (compressed encodings stay compressed), and concurrent journal
-writes share one transaction and one fsync (group commit). A model file is written and renamed
-into place before the row that refers to it is committed; a file without a row is an orphan
-that is never read.
+``kill -9`` at any moment loses nothing that was acknowledged. An accepted update is journaled
+as the bytes the client sent (compressed encodings stay compressed), in a file of its own
+written outside any lock, then recorded by a row; concurrent rows share one transaction and
+one fsync (group commit). A file is always written and renamed into place before the row that
+refers to it is committed; a file without a row is an orphan that is never read, and the files
+of closed rounds are deleted off the critical path (and swept at start-up).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ CREATE TABLE IF NOT EXISTS tasks (
 CREATE TABLE IF NOT EXISTS updates (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     attempt INTEGER NOT NULL, num_examples INTEGER NOT NULL, train_loss REAL, bytes_up INTEGER NOT NULL,
-    accepted_unix REAL NOT NULL, payload BLOB NOT NULL);
+    accepted_unix REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS evaluations (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     num_examples INTEGER NOT NULL, ade_m REAL NOT NULL, fde_m REAL NOT NULL, loss REAL NOT NULL);
@@ -101,7 +102,6 @@ class EvaluationRecord:
 class _JournalWrite:
     task: TaskRecord
     update: AcceptedUpdate
-    payload: bytes
     done: bool = False
     error: BaseException | None = None
 
@@ -135,7 +135,9 @@ class StateStore:
     def __init__(self, state_dir: Path) -> None:
         self.state_dir = Path(state_dir)
         self._models_dir = self.state_dir / "models"
-        self._models_dir.mkdir(parents=True, exist_ok=True)
+        self._updates_dir = self.state_dir / "updates"
+        for folder in (self._models_dir, self._updates_dir):
+            folder.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
         self._journal_cond = threading.Condition()
         self._journal_pending: list[_JournalWrite] = []
@@ -144,6 +146,7 @@ class StateStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
+        self._sweep_update_files()
 
     def close(self) -> None:
         with self._lock:
@@ -312,10 +315,12 @@ class StateStore:
     def journal_update(self, task: TaskRecord, update: AcceptedUpdate, payload: bytes) -> None:
         """Make an accepted update durable: once this returns it survives any crash.
 
-        Callers arriving while a write is under way queue up; the next writer commits the
-        whole queue in one transaction, so ten simultaneous uploads cost about one fsync.
+        The payload file is written by the caller's thread; rows of callers arriving while a
+        commit is under way queue up, and the next writer commits the whole queue in one
+        transaction, so ten simultaneous uploads share one database fsync.
         """
-        entry = _JournalWrite(task, update, payload)
+        atomic_write(self._update_path(task.task_id), payload)
+        entry = _JournalWrite(task, update)
         with self._journal_cond:
             self._journal_pending.append(entry)
             while not entry.done:
@@ -337,12 +342,12 @@ class StateStore:
     def _write_journal_batch(self, batch: list[_JournalWrite]) -> None:
         rows = [
             (e.task.task_id, e.task.client_id, e.task.round, e.task.attempt, e.update.num_examples,
-             e.update.train_loss, e.update.bytes_up, time.time(), e.payload)
+             e.update.train_loss, e.update.bytes_up, time.time())
             for e in batch
         ]
         try:
             with self._transaction() as db:
-                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?)", rows)
         except sqlite3.Error as error:
             for entry in batch:
                 entry.error = error
@@ -360,8 +365,31 @@ class StateStore:
     def is_accepted(self, task_id: str) -> bool:
         return bool(self._query("SELECT 1 FROM updates WHERE task_id=?", (task_id,)))
 
+    def _update_path(self, task_id: str) -> Path:
+        return self._updates_dir / f"{task_id}.pb"
+
     def update_payload(self, task_id: str) -> bytes:
-        return bytes(self._query("SELECT payload FROM updates WHERE task_id=?", (task_id,))[0][0])
+        return self._update_path(task_id).read_bytes()
+
+    def discard_update_files(self, record: RoundRecord) -> None:
+        """Delete a closed round's journal files (they are no longer needed once it is closed)."""
+        for update in self.accepted_updates(record.round, record.attempt):
+            self._update_path(update.task_id).unlink(missing_ok=True)
+
+    def _sweep_update_files(self) -> None:
+        """Remove journal files of rounds that are closed, or of updates never recorded."""
+        placeholders = ",".join("?" for _ in OPEN_PHASES)
+        keep = {
+            f"{task_id}.pb"
+            for (task_id,) in self._query(
+                "SELECT u.task_id FROM updates u JOIN rounds r ON u.round=r.round AND u.attempt=r.attempt "
+                f"WHERE r.phase IN ({placeholders})",
+                OPEN_PHASES,
+            )
+        }
+        for path in [*self._updates_dir.glob("*.pb"), *self._updates_dir.glob(".*.tmp-*")]:
+            if path.name not in keep:
+                path.unlink(missing_ok=True)
 
     def record_evaluation(self, task: TaskRecord, result: EvaluationRecord) -> None:
         with self._transaction() as db:
@@ -426,8 +454,6 @@ class StateStore:
             "UPDATE rounds SET phase=?, closed_unix=?, stats=? WHERE round=? AND attempt=?",
             (phase, closed, json.dumps(record.stats), record.round, record.attempt),
         )
-        # the fit phase is over either way: its journal has served its purpose
-        db.execute("UPDATE updates SET payload=x'' WHERE round=? AND attempt=?", (record.round, record.attempt))
 
     def add_to_round_stat(self, round_number: int, attempt: int, stat: str, amount: int) -> None:
         """Count something that happens after a round closed (a late update) in that round."""
