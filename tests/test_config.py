@@ -71,3 +71,10 @@ def test_every_setting_has_a_documented_flag() -> None:
     help_text = build_parser().format_help()
     for command in ("server", "client", "simulate"):
         assert command in help_text
+
+
+def test_readme_documents_every_setting() -> None:
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    for config_class in (ServerConfig, ClientConfig):
+        for name in config_class.__dataclass_fields__:
+            assert f"| `{name}` |" in readme, f"README lacks setting {name}"
