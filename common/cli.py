@@ -18,6 +18,7 @@ COMMANDS = {
     "benchmark": "fedvru.server.trajectory_benchmark",
     "track": "fedvru.perception.mot",
     "perceive": "fedvru.perception.cli",
+    "fleet": "fedvru.client.fleet",
 }
 
 

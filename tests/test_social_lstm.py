@@ -20,7 +20,7 @@ from fedvru.common.social_lstm import (
     rotate_and_mirror,
 )
 from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import PRED_LEN
+from fedvru.common.windows import OBS_LEN, PRED_LEN
 from conftest import walker_windows
 
 LSTM_MODELS = ("slstm", "olstm", "vlstm")
@@ -62,7 +62,7 @@ def scene(seed: int) -> tuple[np.ndarray, np.ndarray]:
         # inner cell borders, the same spot, and far away
         [[0, 0], [-1, -1], [1, 0], [0, 1], [0.5, -0.5], [-0.5, 0.5], [0, 0], [0.25, 0.75], [7, -3], [-1, 0.99]],
         np.float32,
-    ) + np.float32(3.25)  # a dyadic shift keeps every offset exact
+    ) + np.float32(3.25)  # a dyadic shift keeps every border offset exact
     window_index = np.concatenate([window_index, np.full(len(edge_m), len(counts))])
     return np.concatenate([positions_m, edge_m]), window_index
 
@@ -106,6 +106,26 @@ def test_grid_borders_are_half_open() -> None:
     assert torch.equal(at_origin, expected)
     single_agent_rows = torch.from_numpy(np.flatnonzero(np.bincount(window_index)[window_index] == 1))
     assert single_agent_rows.numel() == 2 and not occupancy[single_agent_rows].any()
+
+
+@pytest.mark.parametrize("name", ["slstm", "olstm"])
+def test_only_neighbours_inside_the_grid_change_a_forecast(name: str) -> None:
+    model = fresh(name)
+    walkers = walker_windows(1, seed=8, max_agents=1)[0]
+    track_m = torch.from_numpy(walkers.positions_m[0])
+
+    def forecast(*tracks_m: torch.Tensor) -> torch.Tensor:
+        """The first track's forecast in a window of ``tracks_m``."""
+        positions_m = torch.stack(tracks_m)
+        window_index = torch.zeros(len(tracks_m), dtype=torch.int64)
+        return model.predict(TrajectoryBatch(positions_m[:, :OBS_LEN], positions_m[:, OBS_LEN:], window_index))[0]
+
+    def with_companion(offset_m: float) -> torch.Tensor:
+        return forecast(track_m, track_m + torch.tensor([0.0, offset_m]))
+
+    alone = forecast(track_m)
+    torch.testing.assert_close(with_companion(1.1 * NEIGHBORHOOD_M / 2), alone, rtol=0, atol=1e-5)
+    assert not torch.allclose(with_companion(0.9 * NEIGHBORHOOD_M / 2), alone, rtol=0, atol=1e-3)
 
 
 def test_neighbour_pairs_are_distinct_agents_of_one_window() -> None:
