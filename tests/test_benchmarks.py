@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, datasets_root
 
 pytestmark = pytest.mark.slow
 
@@ -35,3 +35,19 @@ def test_round_overhead_quick(tmp_path: Path) -> None:
         assert entry["round_close"]["count"] == 2 and entry["round_close"]["mean_ms"] > 0
     assert report["machine"]["cpu_count"] >= 1 and report["command"]
     assert "overhead_a" in result.stdout
+
+
+@pytest.mark.timeout(120)
+def test_tracking_speed_checks_every_sequence_against_the_reference(tmp_path: Path) -> None:
+    mot15 = datasets_root() / "mot15"
+    if not any(mot15.glob("*/det.txt")):
+        pytest.skip(f"MOT15 sequences not found under {mot15} (set FEDVRU_DATASETS)")
+    result = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "benchmarks" / "tracking_speed.py"), "--data", str(mot15), "--repeats", "1",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=110, cwd=REPO_ROOT,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((tmp_path / "tracking_speed.json").read_text())
+    assert len(report["sequences"]) == 11 and report["all_identical"]
+    assert report["total_frames"] == 5500 and report["fps"] > 0
