@@ -111,7 +111,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--out", type=Path, default=DEFAULT_OUT, help=f"folder for {RESULT_FILE} (default: benchmarks/results)"
     )
     parser.add_argument(
-        "--quick", action="store_true", help=f"train on {QUICK_FRACTION:.0%} of the windows and extrapolate"
+        "--quick", action="store_true", help=f"train on {100 * QUICK_FRACTION:.0f}%% of the windows and extrapolate"
     )
     args = parser.parse_args(argv)
     try:
