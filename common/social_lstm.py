@@ -287,9 +287,10 @@ class GaussianLstm(TrajectoryModel):
         return BivariateGaussian.from_raw(torch.stack(raw_steps, dim=1)), torch.stack(track_m, dim=1)
 
 
-@register_model("slstm")
-class SocialLstm(GaussianLstm):
-    """Social-LSTM: pools neighbours' hidden states in a ``grid_size``² grid over ``neighborhood_m``."""
+class _GridLstm(GaussianLstm):
+    """A Gaussian LSTM whose pooling is a ``grid_size``² grid over ``neighborhood_m``."""
+
+    pooling_class: type[GridPooling]
 
     def __init__(
         self,
@@ -303,7 +304,7 @@ class SocialLstm(GaussianLstm):
         seed: int = 0,
     ) -> None:
         super().__init__(
-            pooling=SocialPooling(
+            pooling=self.pooling_class(
                 grid_size=grid_size, neighborhood_m=neighborhood_m, hidden_dim=hidden_dim, embedding_dim=embedding_dim
             ),
             embedding_dim=embedding_dim,
@@ -312,33 +313,20 @@ class SocialLstm(GaussianLstm):
             augment=augment,
             seed=seed,
         )
+
+
+@register_model("slstm")
+class SocialLstm(_GridLstm):
+    """Social-LSTM: pools neighbours' hidden states in a ``grid_size``² grid over ``neighborhood_m``."""
+
+    pooling_class = SocialPooling
 
 
 @register_model("olstm")
-class OccupancyLstm(GaussianLstm):
+class OccupancyLstm(_GridLstm):
     """O-LSTM: pools neighbour counts in a ``grid_size``² grid over ``neighborhood_m``."""
 
-    def __init__(
-        self,
-        *,
-        embedding_dim: int = 64,
-        hidden_dim: int = 128,
-        grid_size: int = 4,
-        neighborhood_m: float = 2.0,
-        relative: bool = True,
-        augment: bool = True,
-        seed: int = 0,
-    ) -> None:
-        super().__init__(
-            pooling=OccupancyPooling(
-                grid_size=grid_size, neighborhood_m=neighborhood_m, hidden_dim=hidden_dim, embedding_dim=embedding_dim
-            ),
-            embedding_dim=embedding_dim,
-            hidden_dim=hidden_dim,
-            relative=relative,
-            augment=augment,
-            seed=seed,
-        )
+    pooling_class = OccupancyPooling
 
 
 @register_model("vlstm")
