@@ -15,9 +15,11 @@ import argparse
 import json
 import logging
 import math
+import multiprocessing
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,6 +60,8 @@ class BenchmarkPlan:
     best_of: int = 20
     seed: int = 0
     window_stride: int = 1  # keep every n-th training window (``--quick`` thins them; tests stay whole)
+    workers: int = 1  # folds trained in parallel, one process each
+    threads_per_worker: int = 1
 
 
 @dataclass
@@ -81,6 +85,13 @@ class BenchmarkResults:
 
     def record(self, table: dict[str, dict[str, dict[str, float]]], method: str, scene: str, ade: float, fde: float) -> None:
         table.setdefault(method, {})[scene] = {"ade": ade, "fde": fde}
+
+    def merge(self, other: BenchmarkResults) -> None:
+        """Fold another fold's results in (folds are disjoint, so nothing is overwritten)."""
+        for mine, theirs in ((self.deterministic, other.deterministic), (self.best_of_k, other.best_of_k),
+                             (self.curves, other.curves)):
+            for method, per_scene in theirs.items():
+                mine.setdefault(method, {}).update(per_scene)
 
 
 def _per_file(folder: Path, stride: int) -> dict[str, list[SceneWindow]]:
@@ -224,16 +235,47 @@ def _plot_curves(curves: dict[str, dict[str, list[dict[str, object]]]], path: Pa
     figure.savefig(path, dpi=110)
 
 
+def _worker_setup(threads: int, log_level: int) -> None:
+    torch.set_num_threads(threads)
+    logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
+
+
+def benchmark_fold(plan: BenchmarkPlan, scene: str) -> BenchmarkResults:
+    """One fold end to end, plots included: the unit of work a worker process runs."""
+    results = BenchmarkResults()
+    models = run_fold(plan, scene, results)
+    if models:
+        _plot_samples(models, load_fold(plan.data_root, scene, plan.window_stride).test,
+                      plan.out_dir / "plots" / f"samples_{scene}.png")
+    return results
+
+
+def _run_folds(plan: BenchmarkPlan) -> BenchmarkResults:
+    """Run the folds, in parallel processes when asked (2 single-threaded processes beat 1 process with 2
+    threads on small LSTMs); the largest fold goes first so the workers finish together."""
+    results = BenchmarkResults()
+    if plan.workers <= 1:
+        for scene in plan.scenes:
+            results.merge(benchmark_fold(plan, scene))
+        return results
+    by_size = sorted(plan.scenes, key=lambda s: -sum(p.stat().st_size for p in ethucy_files(plan.data_root / s / "train")))
+    with ProcessPoolExecutor(max_workers=plan.workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_setup,
+                             initargs=(plan.threads_per_worker, logging.getLogger().getEffectiveLevel())) as pool:
+        for fold_results in pool.map(benchmark_fold, [plan] * len(by_size), by_size):
+            results.merge(fold_results)
+    for table in (results.deterministic, results.best_of_k, results.curves):
+        for method, per_scene in table.items():
+            table[method] = {scene: per_scene[scene] for scene in plan.scenes if scene in per_scene}
+    return results
+
+
 def run_benchmark(plan: BenchmarkPlan, command: str) -> BenchmarkResults:
     started = time.perf_counter()
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     plots = plan.out_dir / "plots"
     plots.mkdir(exist_ok=True)
-    results = BenchmarkResults()
-    for scene in plan.scenes:
-        models = run_fold(plan, scene, results)
-        if models:
-            _plot_samples(models, load_fold(plan.data_root, scene, plan.window_stride).test, plots / f"samples_{scene}.png")
+    results = _run_folds(plan)
     for table in (results.deterministic, results.best_of_k):
         add_averages(table)
     if results.curves:
@@ -242,8 +284,7 @@ def run_benchmark(plan: BenchmarkPlan, command: str) -> BenchmarkResults:
     (plan.out_dir / "results.json").write_text(json.dumps(results.deterministic, indent=2) + "\n")
     (plan.out_dir / "results_best_of_20.json").write_text(json.dumps(results.best_of_k, indent=2) + "\n")
     (plan.out_dir / "curves.json").write_text(json.dumps(results.curves, indent=2) + "\n")
-    run_info = {"command": command, "wall_time_s": wall_s, "plan": {k: str(v) for k, v in asdict(plan).items()},
-                "torch_threads": torch.get_num_threads()}
+    run_info = {"command": command, "wall_time_s": wall_s, "plan": {k: str(v) for k, v in asdict(plan).items()}}
     (plan.out_dir / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
     published = {"published-slstm": {s: {"ade": a, "fde": f} for s, (a, f) in PUBLISHED_SLSTM.items() if s in plan.scenes}}
     add_averages(published)
@@ -270,7 +311,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--proximal-mu", type=float, default=BenchmarkPlan.proximal_mu, help="FedProx mu of slstm-fedprox")
     parser.add_argument("--mu-sweep", default="0.001,0.01,0.1,1", help="FedProx mu values also run ('' for none)")
     parser.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch order")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per fold process")
+    parser.add_argument("--workers", type=int, default=1, help="folds trained in parallel (one process each)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 epoch/round, thinned data, no sweep")
 
 
@@ -294,6 +336,8 @@ def run(args: argparse.Namespace) -> int:
         best_of=3 if args.quick else 20,
         seed=args.seed,
         window_stride=25 if args.quick else 1,
+        workers=max(1, args.workers),
+        threads_per_worker=max(1, args.threads),
     )
     results = run_benchmark(plan, " ".join(["fedvru", *sys.argv[1:]]))
     sys.stdout.write((plan.out_dir / "results.md").read_text())

@@ -32,3 +32,18 @@ def test_quick_benchmark_writes_tables_curves_and_plots(tmp_path: Path) -> None:
     assert "| ZARA1 |" in (out / "results.md").read_text()
     assert (out / "plots" / "samples_zara1.png").stat().st_size > 10_000
     assert (out / "plots" / "federated_curves.png").stat().st_size > 10_000
+
+
+def test_parallel_folds_give_the_serial_numbers(tmp_path: Path) -> None:
+    data = datasets_root() / "eth_ucy"
+    if not (data / "zara1" / "train").is_dir():
+        pytest.skip(f"ETH/UCY data not found under {data} (set FEDVRU_DATASETS)")
+    common = ["benchmark", "trajectories", "--data", str(data), "--quick", "--scenes", "zara1,hotel",
+              "--methods", "cv,slstm-fedavg", "--threads", "1"]
+    assert main([*common, "--out", str(tmp_path / "serial")]) == 0
+    assert main([*common, "--out", str(tmp_path / "parallel"), "--workers", "2"]) == 0
+    for name in ("results.json", "results_best_of_20.json", "curves.json"):
+        serial = json.loads((tmp_path / "serial" / name).read_text())
+        parallel = json.loads((tmp_path / "parallel" / name).read_text())
+        assert parallel == serial, name
+        assert list(parallel["slstm-fedavg"]) == ["zara1", "hotel"] + (["avg"] if name != "curves.json" else [])
