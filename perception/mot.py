@@ -117,8 +117,9 @@ def track_sequence(detections_by_frame: Mapping[int, np.ndarray], config: SortCo
     empty = np.empty((0, 5))
     rows = []
     for frame in range(1, max(detections_by_frame) + 1):
-        for x1, y1, x2, y2, track_id in tracker.update(detections_by_frame.get(frame, empty)):
-            rows.append(TrackRow(frame, int(track_id), float(x1), float(y1), float(x2 - x1), float(y2 - y1)))
+        reported = tracker.step(detections_by_frame.get(frame, empty))
+        for (x1, y1, x2, y2), track_id in zip(reported.boxes.tolist(), reported.track_ids.tolist()):
+            rows.append(TrackRow(frame, track_id, x1, y1, x2 - x1, y2 - y1))
     return rows
 
 

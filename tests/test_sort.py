@@ -19,14 +19,15 @@ from fedvru.perception.mot import (
     tracks_by_frame,
     write_mot_tracks,
 )
+from filterpy.kalman import KalmanFilter
+
 from fedvru.perception.sort import (
-    BoxTrack,
+    BoxKalmanBank,
     SortConfig,
     SortTracker,
-    box_kalman_filter,
-    box_to_measurement,
+    boxes_to_measurements,
     iou_matrix,
-    state_to_box,
+    states_to_boxes,
 )
 
 MOT15_SEQUENCES = [
@@ -80,37 +81,90 @@ def test_mota_on_ground_truth(sequence: str) -> None:
     assert 0.5 <= ours.motp <= 1.0
 
 
-def test_kalman_model_is_the_papers() -> None:
-    kf = box_kalman_filter(np.array([10.0, 20.0, 30.0, 60.0]))
-    expected_f = np.eye(7)
-    expected_f[0, 4] = expected_f[1, 5] = expected_f[2, 6] = 1.0
-    np.testing.assert_array_equal(kf.F, expected_f)
-    np.testing.assert_array_equal(kf.H, np.hstack((np.eye(4), np.zeros((4, 3)))))
-    np.testing.assert_array_equal(kf.R, np.diag([1.0, 1.0, 10.0, 10.0]))
-    np.testing.assert_array_equal(kf.P, np.diag([10.0] * 4 + [10000.0] * 3))
-    np.testing.assert_allclose(kf.Q, np.diag([1.0] * 4 + [0.01, 0.01, 0.0001]), rtol=1e-15, atol=0)
-    np.testing.assert_array_equal(kf.x[:, 0], [20.0, 40.0, 800.0, 0.5, 0.0, 0.0, 0.0])
+def reference_filter(box: np.ndarray) -> KalmanFilter:
+    """The reference implementation's per-track filterpy filter, built as it builds it."""
+    kf = KalmanFilter(dim_x=7, dim_z=4)
+    kf.F = np.array([[1, 0, 0, 0, 1, 0, 0], [0, 1, 0, 0, 0, 1, 0], [0, 0, 1, 0, 0, 0, 1], [0, 0, 0, 1, 0, 0, 0],
+                     [0, 0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 0, 1]], dtype=float)
+    kf.H = np.array([[1, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0]],
+                    dtype=float)
+    kf.R[2:, 2:] *= 10.0
+    kf.P[4:, 4:] *= 1000.0
+    kf.P *= 10.0
+    kf.Q[-1, -1] *= 0.01
+    kf.Q[4:, 4:] *= 0.01
+    kf.x[:4] = boxes_to_measurements(box[None, :4]).reshape(4, 1)
+    return kf
+
+
+def test_noise_matrices_are_the_papers() -> None:
+    reference = reference_filter(np.array([10.0, 20.0, 30.0, 60.0]))
+    np.testing.assert_array_equal(BoxKalmanBank.MEASUREMENT_NOISE, reference.R)
+    np.testing.assert_array_equal(BoxKalmanBank.INITIAL_COVARIANCE, reference.P)
+    np.testing.assert_array_equal(BoxKalmanBank.PROCESS_NOISE, reference.Q)
+    np.testing.assert_array_equal(np.diag(BoxKalmanBank.PROCESS_NOISE), [1.0] * 4 + [0.01, 0.01, 0.01 * 0.01])
+    bank = BoxKalmanBank()
+    bank.add(np.array([[10.0, 20.0, 30.0, 60.0]]))
+    np.testing.assert_array_equal(bank.x[0], [20.0, 40.0, 800.0, 0.5, 0.0, 0.0, 0.0])
+
+
+def test_bank_equals_one_filterpy_filter_per_track() -> None:
+    """Random walkers: tracks start, are updated in random subsets, and stop, as in SORT."""
+    rng = np.random.default_rng(7)
+    bank = BoxKalmanBank()
+    references: list[KalmanFilter] = []
+    for step in range(60):
+        bank.predict()
+        for kf in references:
+            if kf.x[2, 0] + kf.x[6, 0] <= 0.0:
+                kf.x[6, 0] = 0.0
+            kf.predict()
+        if references:
+            rows = np.flatnonzero(rng.random(len(references)) < 0.7)
+            centres = bank.x[rows, :2] + rng.normal(0.0, 3.0, (len(rows), 2))
+            sizes = rng.uniform(20.0, 80.0, (len(rows), 2))
+            boxes = np.hstack((centres - sizes / 2, centres + sizes / 2))
+            bank.update(rows, boxes)
+            for row, box in zip(rows, boxes):
+                references[row].update(boxes_to_measurements(box[None]).reshape(4, 1))
+        if step % 7 == 0:
+            new = rng.uniform(0.0, 500.0, (2, 2))
+            boxes = np.hstack((new, new + rng.uniform(20.0, 80.0, (2, 2))))
+            bank.add(boxes)
+            references.extend(reference_filter(box) for box in boxes)
+        if step % 11 == 10:
+            keep = np.ones(len(references), dtype=bool)
+            keep[0] = False
+            bank.keep(keep)
+            references = references[1:]
+        assert len(bank) == len(references)
+        for row, kf in enumerate(references):
+            np.testing.assert_allclose(bank.x[row], kf.x[:, 0], rtol=1e-12, atol=1e-9)
+            np.testing.assert_allclose(bank.P[row], kf.P, rtol=1e-12, atol=1e-9)
 
 
 def test_box_and_measurement_round_trip() -> None:
-    detection = np.array([-5.5, 3.25, 40.0, 100.5])
-    np.testing.assert_allclose(state_to_box(box_to_measurement(detection)), detection, rtol=1e-12)
-    assert not np.isfinite(state_to_box(np.array([[1.0], [1.0], [-4.0], [1.0]]))).all()
+    detections = np.array([[-5.5, 3.25, 40.0, 100.5], [0.0, 0.0, 1.0, 2.0]])
+    np.testing.assert_allclose(states_to_boxes(boxes_to_measurements(detections)), detections, rtol=1e-12)
+    assert not np.isfinite(states_to_boxes(np.array([[1.0, 1.0, -4.0, 1.0]]))).all()
 
 
 def test_negative_area_velocity_is_zeroed_before_predict() -> None:
-    track = BoxTrack(np.array([0.0, 0.0, 10.0, 10.0]), track_id=1, detection_index=0)
-    track.kf.x[6, 0] = -150.0  # would drive the area (100) negative
-    track.predict()
-    assert (track.kf.x[2, 0], track.kf.x[6, 0]) == (100.0, 0.0)
+    bank = BoxKalmanBank()
+    bank.add(np.array([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 10.0]]))
+    bank.x[:, 6] = [-150.0, -50.0]  # the first would drive the area (100) negative
+    bank.predict()
+    np.testing.assert_array_equal(bank.x[:, 2], [100.0, 50.0])
+    np.testing.assert_array_equal(bank.x[:, 6], [0.0, -50.0])
 
 
 def test_diverged_track_is_dropped() -> None:
     tracker = SortTracker()
-    tracker.update(np.array([box(0, 0, 10, 10)]))
-    tracker.tracks[0].kf.x[3, 0] = -1.0  # negative aspect ratio: the predicted box is NaN
+    tracker.update(np.array([box(0, 0, 10, 10), box(100, 0, 10, 10)]))
+    tracker.filters.x[0, 3] = -1.0  # negative aspect ratio: the predicted box is NaN
     tracker.update(EMPTY)
-    assert tracker.tracks == ()
+    assert tracker.track_ids.tolist() == [2]
+    assert len(tracker.filters) == 1
 
 
 def test_crossing_objects_keep_their_ids() -> None:
