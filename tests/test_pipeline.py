@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -78,7 +79,13 @@ def test_perceive_on_the_pets09_video_writes_tracks_trajectories_and_preview(pet
     assert len(windows_from_rows(rows, "vtest")) > 0
     summary = json.loads((pets09_run / "summary.json").read_text())
     assert summary["units"] == "pixels" and summary["frames"] == PETS09_FRAMES and summary["windows"] > 0
-    assert summary["tracks"] >= 4  # PETS09 S2.L1 has 4-8 walkers in view in its first seconds
+    # Measured with YOLO-Fastest-1.1-XL and opencv-python-headless 4.14 on these 120 frames: 16 tracks,
+    # 4 of them lasting 58-98 frames (the walkers crossing the square), 11 trajectories, 6 windows,
+    # a median of 4 reported boxes per frame. The ranges allow another OpenCV build's rounding.
+    assert 12 <= summary["tracks"] <= 20 and 8 <= summary["trajectories"] <= 14 and 4 <= summary["windows"] <= 9
+    frames_by_track = Counter(row["track_id"] for row in tracks)
+    assert 3 <= sum(1 for count in frames_by_track.values() if count >= 50) <= 6  # stable tracks of the walkers
+    assert 3 <= np.median(list(Counter(row["frame"] for row in tracks).values())) <= 5
     preview = cv2.VideoCapture(str(pets09_run / "preview.mp4"))
     assert preview.isOpened() and int(preview.get(cv2.CAP_PROP_FRAME_COUNT)) == PETS09_FRAMES
     preview.release()
