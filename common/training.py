@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,7 +93,10 @@ def proximal_term(model: nn.Module, global_params: Mapping[str, Tensor]) -> Tens
 
 
 def train_local(
-    model: TrajectoryModel, windows: Sequence[SceneWindow], config: LocalTrainingConfig
+    model: TrajectoryModel,
+    windows: Sequence[SceneWindow],
+    config: LocalTrainingConfig,
+    on_epoch_end: Callable[[int], None] | None = None,
 ) -> LocalTrainingResult:
     """Train ``model`` in place on ``windows``, starting from its current (global) weights.
 
@@ -103,7 +106,8 @@ def train_local(
     budget; the first step, having no estimate, is undone if it overruns the budget, so a budget
     too short for one step yields ``local_steps == 0``. The budget and ``duration_s`` cover the
     training loop, not the setup: a process's first Adam construction imports ``torch._dynamo``
-    (over a second), which must not eat a vehicle's first round.
+    (over a second), which must not eat a vehicle's first round. ``on_epoch_end(epoch)`` is called
+    after each completed epoch (1-based), e.g. for checkpoint selection on validation data.
     """
     if not windows:
         raise ValueError("train_local needs at least one training window")
@@ -115,6 +119,7 @@ def train_local(
     rng = np.random.default_rng(config.seed)
     orders = (rng.permutation(len(windows)) for _ in range(config.epochs))
     batches = (chunk for order in orders for chunk in _chunks(order, config.batch_size))
+    steps_per_epoch = math.ceil(len(windows) / config.batch_size)
     losses: list[float] = []
     steps_duration_s = 0.0
     budget_exhausted = False
@@ -142,11 +147,13 @@ def train_local(
             losses.clear()
             budget_exhausted = True
             break
+        if on_epoch_end is not None and len(losses) % steps_per_epoch == 0:
+            on_epoch_end(len(losses) // steps_per_epoch)
     model.train(was_training)
     return LocalTrainingResult(
         num_examples=sum(window.num_agents for window in windows),
         local_steps=len(losses),
-        epochs_completed=len(losses) / math.ceil(len(windows) / config.batch_size),
+        epochs_completed=len(losses) / steps_per_epoch,
         mean_loss=float(np.mean(losses)) if losses else math.nan,
         duration_s=time.perf_counter() - started_s,
         budget_exhausted=budget_exhausted,

@@ -38,6 +38,9 @@ class InProcessPlan:
     min_fit_clients: int = 1
     eval_every: int = 1
     seed: int = 0
+    # Return the global model of the round with the lowest federated-evaluation ADE rather than
+    # the last one: model selection on the clients' held-out data, as a server can do.
+    select_best: bool = False
 
 
 def _weighted_evaluation(model: TrajectoryModel, clients: Sequence[SimulatedClient]) -> dict[str, float]:
@@ -57,9 +60,12 @@ def run_inprocess_federation(
     plan: InProcessPlan,
     on_round: Callable[[dict[str, object]], None] | None = None,
 ) -> tuple[TrajectoryModel, list[dict[str, object]]]:
-    """Run ``plan.rounds`` rounds and return the final global model and one history entry per round."""
+    """Run ``plan.rounds`` rounds; return the final (or, with ``plan.select_best``, the best-evaluated)
+    global model and one history entry per round."""
     if not clients:
         raise ValueError("a federation needs at least one client")
+    if plan.select_best and not plan.eval_every:
+        raise ValueError("select_best needs federated evaluation (eval_every >= 1)")
     torch.manual_seed(plan.seed)
     hparams = json.loads(json.dumps(dict(model_hparams)))  # exactly what the network would carry
     global_model = build_model(model_name, hparams)
@@ -68,6 +74,7 @@ def run_inprocess_federation(
     settings = strategy.fit_settings()
     encoding = ENCODING_BY_NAME[settings.update_encoding]
     history: list[dict[str, object]] = []
+    states_by_round: dict[int, dict[str, torch.Tensor]] = {}
     for round_number in range(1, plan.rounds + 1):
         selection = sample_clients(
             list(by_name),
@@ -111,8 +118,20 @@ def run_inprocess_federation(
         }
         if plan.eval_every and round_number % plan.eval_every == 0:
             entry.update(_weighted_evaluation(global_model, clients))
+            if plan.select_best:
+                states_by_round[round_number] = global_state
         history.append(entry)
         if on_round is not None:
             on_round(entry)
+    if plan.select_best:
+        global_model.load_state_dict(states_by_round[best_round(history)])
     return global_model, history
+
+
+def best_round(history: Sequence[Mapping[str, object]]) -> int:
+    """The evaluated round with the lowest federated ADE (the earliest on a tie)."""
+    evaluated = [entry for entry in history if entry.get("ade") is not None]
+    if not evaluated:
+        raise ValueError("no round of this history was evaluated")
+    return int(min(evaluated, key=lambda entry: float(entry["ade"]))["round"])  # type: ignore[arg-type,call-overload]
 

@@ -5,8 +5,10 @@ other four (``<scene>/train``), select nothing on the test scene, and report det
 ADE/FDE in metres on ``<scene>/test`` (8 observed, 12 predicted steps at 2.5 Hz). Federated
 methods put one client on each training scene file and run through the same strategy and
 client training code as the gRPC service (``fedvru.server.inprocess``); clients evaluate on
-their local validation split every round, which gives the training curves. Best-of-20 numbers
-are reported in a separate table and never mixed with the deterministic ones.
+their local validation split every round, which gives the training curves. By default the
+checkpoint kept is the epoch (or round) with the lowest ADE on the training scenes' ``val``
+split, as Social GAN selects its checkpoints; the test scene is never looked at. Best-of-20
+numbers are reported in a separate table and never mixed with the deterministic ones.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from fedvru.common.models import TrajectoryModel, build_model, collate_windows
 from fedvru.common.social_lstm import best_of_k_errors
 from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
 from fedvru.common.windows import OBS_LEN, SceneWindow
-from fedvru.server.inprocess import InProcessPlan, SimulatedClient, run_inprocess_federation
+from fedvru.server.inprocess import InProcessPlan, SimulatedClient, best_round, run_inprocess_federation
 from fedvru.server.strategy import ClientFitSettings, build_strategy
 
 log = logging.getLogger(__name__)
@@ -60,6 +62,7 @@ class BenchmarkPlan:
     best_of: int = 20
     seed: int = 0
     window_stride: int = 1  # keep every n-th training window (``--quick`` thins them; tests stay whole)
+    select_on_validation: bool = True  # keep the epoch / round with the best validation ADE, not the last
     workers: int = 1  # folds trained in parallel, one process each
     threads_per_worker: int = 1
 
@@ -76,12 +79,21 @@ class FoldData:
     def pooled_train(self) -> list[SceneWindow]:
         return [w for windows in self.train_by_scene.values() for w in windows]
 
+    @property
+    def pooled_val(self) -> list[SceneWindow]:
+        return [w for windows in self.val_by_scene.values() for w in windows]
+
+    def val_of(self, train_scene: str) -> list[SceneWindow]:
+        """The validation windows recorded where ``train_scene`` was (``<name>_train`` ↔ ``<name>_val``)."""
+        return self.val_by_scene.get(train_scene.replace("_train", "_val"), [])
+
 
 @dataclass
 class BenchmarkResults:
     deterministic: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     best_of_k: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     curves: dict[str, dict[str, list[dict[str, object]]]] = field(default_factory=dict)
+    selected: dict[str, dict[str, list[int]]] = field(default_factory=dict)  # epoch or round kept, per model
 
     def record(self, table: dict[str, dict[str, dict[str, float]]], method: str, scene: str, ade: float, fde: float) -> None:
         table.setdefault(method, {})[scene] = {"ade": ade, "fde": fde}
@@ -89,7 +101,7 @@ class BenchmarkResults:
     def merge(self, other: BenchmarkResults) -> None:
         """Fold another fold's results in (folds are disjoint, so nothing is overwritten)."""
         for mine, theirs in ((self.deterministic, other.deterministic), (self.best_of_k, other.best_of_k),
-                             (self.curves, other.curves)):
+                             (self.curves, other.curves), (self.selected, other.selected)):
             for method, per_scene in theirs.items():
                 mine.setdefault(method, {}).update(per_scene)
 
@@ -115,26 +127,54 @@ def _fresh_model(name: str, seed: int) -> TrajectoryModel:
     return build_model(name)
 
 
-def _train_central(plan: BenchmarkPlan, model_name: str, windows: list[SceneWindow], seed: int) -> TrajectoryModel:
+class _BestOnValidation:
+    """Keeps the weights of the epoch with the lowest validation ADE (the model is left holding them)."""
+
+    def __init__(self, model: TrajectoryModel, val_windows: list[SceneWindow]) -> None:
+        self.model = model
+        self.val_windows = val_windows
+        self.best_ade = math.inf
+        self.best_epoch = 0
+        self._best_state: dict[str, torch.Tensor] = {}
+
+    def observe(self, epoch: int) -> None:
+        ade = evaluate(self.model, self.val_windows).ade_m
+        if ade < self.best_ade:
+            self.best_ade, self.best_epoch = ade, epoch
+            self._best_state = {name: t.detach().clone() for name, t in self.model.state_dict().items()}
+
+    def restore(self) -> None:
+        self.model.load_state_dict(self._best_state)
+
+
+def _train_central(
+    plan: BenchmarkPlan, model_name: str, windows: list[SceneWindow], val_windows: list[SceneWindow], seed: int
+) -> tuple[TrajectoryModel, int]:
+    """A model trained for ``plan.epochs`` and the epoch kept (the best on ``val_windows``, or the last)."""
     model = _fresh_model(model_name, seed)
-    train_local(model, windows, _training_config(plan, plan.epochs, seed))
-    return model
+    if not (plan.select_on_validation and val_windows):
+        train_local(model, windows, _training_config(plan, plan.epochs, seed))
+        return model, plan.epochs
+    best = _BestOnValidation(model, val_windows)
+    train_local(model, windows, _training_config(plan, plan.epochs, seed), on_epoch_end=best.observe)
+    best.restore()
+    return model, best.best_epoch
 
 
 def _federated(
     plan: BenchmarkPlan, fold: FoldData, strategy_name: str, mu: float
-) -> tuple[TrajectoryModel, list[dict[str, object]]]:
-    clients = [
-        SimulatedClient(name, windows, fold.val_by_scene.get(name.replace("_train", "_val"), []))
-        for name, windows in fold.train_by_scene.items()
-    ]
+) -> tuple[TrajectoryModel, list[dict[str, object]], int]:
+    """The federated model and its curve, and the round kept (the best federated validation ADE, or the last)."""
+    clients = [SimulatedClient(name, windows, fold.val_of(name)) for name, windows in fold.train_by_scene.items()]
     settings = ClientFitSettings(
         proximal_mu=mu, local_epochs=plan.local_epochs, batch_size=plan.batch_size, learning_rate=plan.learning_rate,
         update_encoding="raw", topk_fraction=0.01, update_kind="delta",
     )
-    return run_inprocess_federation(
-        "slstm", {}, clients, build_strategy(strategy_name, settings), InProcessPlan(rounds=plan.rounds, seed=plan.seed)
+    model, history = run_inprocess_federation(
+        "slstm", {}, clients, build_strategy(strategy_name, settings),
+        InProcessPlan(rounds=plan.rounds, seed=plan.seed, select_best=plan.select_on_validation),
     )
+    return model, history, best_round(history) if plan.select_on_validation else plan.rounds
 
 
 def _mu_label(mu: float) -> str:
@@ -149,12 +189,16 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
     models: dict[str, TrajectoryModel] = {}
     for method in plan.methods:
         started = time.perf_counter()
+        selected = results.selected.setdefault(method, {})
         if method == "cv":
             models[method] = build_model("cv")
         elif method in CENTRAL_MODELS:
-            models[method] = _train_central(plan, CENTRAL_MODELS[method], fold.pooled_train, plan.seed)
+            models[method], epoch = _train_central(plan, CENTRAL_MODELS[method], fold.pooled_train, fold.pooled_val, plan.seed)
+            selected[scene] = [epoch]
         elif method == "slstm-local":
-            local = [evaluate(_train_central(plan, "slstm", w, plan.seed), fold.test) for w in fold.train_by_scene.values()]
+            trained = [_train_central(plan, "slstm", w, fold.val_of(name), plan.seed) for name, w in fold.train_by_scene.items()]
+            local = [evaluate(model, fold.test) for model, _ in trained]
+            selected[scene] = [epoch for _, epoch in trained]
             results.record(results.deterministic, method, scene, sum(r.ade_m for r in local) / len(local),
                            sum(r.fde_m for r in local) / len(local))
             log.info("fold %s %s: %.1f s", scene, method, time.perf_counter() - started)
@@ -162,8 +206,9 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
         elif method in ("slstm-fedavg", "slstm-fedprox"):
             strategy_name = method.removeprefix("slstm-")
             mu = plan.proximal_mu if strategy_name == "fedprox" else 0.0
-            models[method], history = _federated(plan, fold, strategy_name, mu)
+            models[method], history, kept_round = _federated(plan, fold, strategy_name, mu)
             results.curves.setdefault(method, {})[scene] = history
+            selected[scene] = [kept_round]
         else:
             raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
         result = evaluate(models[method], fold.test)
@@ -174,10 +219,13 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
         log.info("fold %s %s: ADE %.3f FDE %.3f (%.1f s)", scene, method, result.ade_m, result.fde_m,
                  time.perf_counter() - started)
     for mu in plan.mu_sweep:
-        model, history = _federated(plan, fold, "fedprox", mu)
+        model, history, kept_round = _federated(plan, fold, "fedprox", mu)
         result = evaluate(model, fold.test)
         results.record(results.deterministic, _mu_label(mu), scene, result.ade_m, result.fde_m)
         results.curves.setdefault(_mu_label(mu), {})[scene] = history
+        results.selected.setdefault(_mu_label(mu), {})[scene] = [kept_round]
+        log.info("fold %s %s: ADE %.3f FDE %.3f", scene, _mu_label(mu), result.ade_m, result.fde_m)
+    results.selected.pop("cv", None)
     return models
 
 
@@ -193,6 +241,16 @@ def markdown_table(table: dict[str, dict[str, dict[str, float]]], scenes: Sequen
     for scene in [*scenes, "avg"]:
         cells = [f"{table[m][scene]['ade']:.2f}/{table[m][scene]['fde']:.2f}" if scene in table[m] else "-" for m in methods]
         lines.append(f"| {scene.upper()} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def selection_table(selected: dict[str, dict[str, list[int]]], scenes: Sequence[str], on_validation: bool) -> str:
+    """Which epoch (central, one per local model) or round (federated) each fold's model is from."""
+    title = "best validation ADE" if on_validation else "the last one"
+    lines = [f"### Epoch / round kept ({title})", "", "| method | " + " | ".join(s.upper() for s in scenes) + " |",
+             "|---" * (len(scenes) + 1) + "|"]
+    for method, per_scene in selected.items():
+        lines.append(f"| {method} | " + " | ".join(",".join(map(str, per_scene.get(s, []))) or "-" for s in scenes) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -264,7 +322,7 @@ def _run_folds(plan: BenchmarkPlan) -> BenchmarkResults:
                              initargs=(plan.threads_per_worker, logging.getLogger().getEffectiveLevel())) as pool:
         for fold_results in pool.map(benchmark_fold, [plan] * len(by_size), by_size):
             results.merge(fold_results)
-    for table in (results.deterministic, results.best_of_k, results.curves):
+    for table in (results.deterministic, results.best_of_k, results.curves, results.selected):
         for method, per_scene in table.items():
             table[method] = {scene: per_scene[scene] for scene in plan.scenes if scene in per_scene}
     return results
@@ -284,6 +342,7 @@ def run_benchmark(plan: BenchmarkPlan, command: str) -> BenchmarkResults:
     (plan.out_dir / "results.json").write_text(json.dumps(results.deterministic, indent=2) + "\n")
     (plan.out_dir / "results_best_of_20.json").write_text(json.dumps(results.best_of_k, indent=2) + "\n")
     (plan.out_dir / "curves.json").write_text(json.dumps(results.curves, indent=2) + "\n")
+    (plan.out_dir / "selected.json").write_text(json.dumps(results.selected, indent=2) + "\n")
     run_info = {"command": command, "wall_time_s": wall_s, "plan": {k: str(v) for k, v in asdict(plan).items()}}
     (plan.out_dir / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
     published = {"published-slstm": {s: {"ade": a, "fde": f} for s, (a, f) in PUBLISHED_SLSTM.items() if s in plan.scenes}}
@@ -294,6 +353,8 @@ def run_benchmark(plan: BenchmarkPlan, command: str) -> BenchmarkResults:
     ]
     if results.best_of_k:
         markdown.append(markdown_table(results.best_of_k, plan.scenes, f"Best-of-{plan.best_of} ADE/FDE (m), per pedestrian"))
+    if results.selected:
+        markdown.append(selection_table(results.selected, plan.scenes, plan.select_on_validation))
     (plan.out_dir / "results.md").write_text("\n".join(markdown))
     return results
 
@@ -313,6 +374,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch order")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per fold process")
     parser.add_argument("--workers", type=int, default=1, help="folds trained in parallel (one process each)")
+    parser.add_argument("--selection", choices=["best-val", "last"], default="best-val",
+                        help="checkpoint kept: best validation ADE (default) or the last epoch/round")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 epoch/round, thinned data, no sweep")
 
 
@@ -337,6 +400,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         window_stride=25 if args.quick else 1,
         workers=max(1, args.workers),
+        select_on_validation=args.selection == "best-val",
         threads_per_worker=max(1, args.threads),
     )
     results = run_benchmark(plan, " ".join(["fedvru", *sys.argv[1:]]))

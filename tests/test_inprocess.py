@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from fedvru.server.inprocess import InProcessPlan, SimulatedClient, run_inprocess_federation
+import pytest
+
+from fedvru.common.training import evaluate
+from fedvru.server.inprocess import InProcessPlan, SimulatedClient, best_round, run_inprocess_federation
 from fedvru.server.strategy import ClientFitSettings, build_strategy
 from conftest import walker_windows
 
@@ -48,3 +51,25 @@ def test_partial_participation_and_lossy_encoding() -> None:
     _, history = run_inprocess_federation("lstm-ed", HPARAMS, _clients(), build_strategy("fedavg", _settings(0.0, "int8")), plan)
     assert [h["selected"] for h in history] == [2, 2]  # ceil(0.34 × 3)
     assert all(h["ade"] is not None and h["ade"] > 0 for h in history)
+
+
+def test_select_best_returns_the_round_with_the_lowest_federated_ade() -> None:
+    clients = _clients()
+    plan = InProcessPlan(rounds=4, seed=3, select_best=True)
+    model, history = run_inprocess_federation("lstm-ed", HPARAMS, clients, build_strategy("fedavg", _settings(0.0, "raw")),
+                                              plan)
+    kept = best_round(history)
+    assert history[kept - 1]["ade"] == min(h["ade"] for h in history)
+    results = [evaluate(model, c.test_windows) for c in clients]
+    ade = sum(r.ade_m * r.num_examples for r in results) / sum(r.num_examples for r in results)
+    assert ade == pytest.approx(history[kept - 1]["ade"], rel=1e-12)
+
+
+def test_best_round_skips_rounds_without_evaluation() -> None:
+    assert best_round([{"round": 1, "ade": None}, {"round": 2, "ade": 0.5}, {"round": 3, "ade": 0.4}]) == 3
+    assert best_round([{"round": 1, "ade": 0.4}, {"round": 2, "ade": 0.4}]) == 1
+    with pytest.raises(ValueError, match="no round"):
+        best_round([{"round": 1, "ade": None}])
+    with pytest.raises(ValueError, match="select_best needs"):
+        run_inprocess_federation("lstm-ed", HPARAMS, _clients(), build_strategy("fedavg", _settings(0.0)),
+                                 InProcessPlan(rounds=1, eval_every=0, select_best=True))

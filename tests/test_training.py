@@ -123,6 +123,18 @@ def test_result_reports_examples_steps_and_epochs() -> None:
     assert not result.budget_exhausted
 
 
+def test_epoch_callback_sees_each_finished_epoch_with_its_weights() -> None:
+    model = fresh_model()
+    seen: list[tuple[int, float]] = []
+    train_local(model, WINDOWS, LocalTrainingConfig(epochs=3, batch_size=10),
+                on_epoch_end=lambda epoch: seen.append((epoch, evaluate(model, WINDOWS[:8]).ade_m)))
+    assert [epoch for epoch, _ in seen] == [1, 2, 3]
+    assert seen[-1][1] == evaluate(model, WINDOWS[:8]).ade_m  # called after the epoch's last step
+    again = fresh_model()
+    train_local(again, WINDOWS, LocalTrainingConfig(epochs=3, batch_size=10))
+    assert_same_weights(model, again)  # observing does not change the training
+
+
 def test_time_budget_keeps_partial_work() -> None:
     model = fresh_model()
     global_params = snapshot_parameters(model)

@@ -29,7 +29,11 @@ def test_quick_benchmark_writes_tables_curves_and_plots(tmp_path: Path) -> None:
     assert set(best) == {"slstm-central", "slstm-fedprox"}
     curves = json.loads((out / "curves.json").read_text())
     assert [h["round"] for h in curves["slstm-fedprox"]["zara1"]] == [1, 2]
+    kept_round = min(curves["slstm-fedprox"]["zara1"], key=lambda h: h["ade"])["round"]
     assert "| ZARA1 |" in (out / "results.md").read_text()
+    assert "Epoch / round kept (best validation ADE)" in (out / "results.md").read_text()
+    assert json.loads((out / "selected.json").read_text()) == {"slstm-central": {"zara1": [1]},
+                                                               "slstm-fedprox": {"zara1": [kept_round]}}
     assert (out / "plots" / "samples_zara1.png").stat().st_size > 10_000
     assert (out / "plots" / "federated_curves.png").stat().st_size > 10_000
 
@@ -42,8 +46,8 @@ def test_parallel_folds_give_the_serial_numbers(tmp_path: Path) -> None:
               "--methods", "cv,slstm-fedavg", "--threads", "1"]
     assert main([*common, "--out", str(tmp_path / "serial")]) == 0
     assert main([*common, "--out", str(tmp_path / "parallel"), "--workers", "2"]) == 0
-    for name in ("results.json", "results_best_of_20.json", "curves.json"):
+    for name in ("results.json", "results_best_of_20.json", "curves.json", "selected.json"):
         serial = json.loads((tmp_path / "serial" / name).read_text())
         parallel = json.loads((tmp_path / "parallel" / name).read_text())
         assert parallel == serial, name
-        assert list(parallel["slstm-fedavg"]) == ["zara1", "hotel"] + (["avg"] if name != "curves.json" else [])
+        assert list(parallel["slstm-fedavg"]) == ["zara1", "hotel"] + (["avg"] if name.startswith("results") else [])
