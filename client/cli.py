@@ -15,8 +15,15 @@ from fedvru.client.connection import Backoff, FederationConnection, ServerRefuse
 from fedvru.client.security import channel_security
 from fedvru.common.cli import add_config_file_argument
 from fedvru.common.config import add_config_arguments, config_from_args
-from fedvru.common.datasets import DatasetProvider, files_shard, synthetic_shard
-from fedvru.perception.pipeline import PerceptionConfig, PerceptionProvider, detector_spec, load_calibration, open_source
+from fedvru.common.datasets import AnnotationShard, DatasetProvider, files_shard, synthetic_shard
+from fedvru.perception.pipeline import (
+    PerceivedShardProvider,
+    PerceptionConfig,
+    PerceptionProvider,
+    detector_spec,
+    load_calibration,
+    open_source,
+)
 
 CONFIG_SECTION = "client"
 
@@ -30,21 +37,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def dataset_provider(config: ClientConfig) -> DatasetProvider:
-    if config.dataset == "ethucy":
-        assert config.data_path is not None
-        return files_shard(config.data_path, config.shard_index, config.num_shards)
+    keep_dir = config.state_dir / "perception" if config.perception_keep_files else None
     if config.dataset == "perception":
         assert config.perception_source is not None
         detector = detector_spec(
             config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px
         )
-        return PerceptionProvider(
-            open_source(config.perception_source_kind, config.perception_source, detector, config.perception_fps),
+        source, calibration = open_source(
+            config.perception_source_kind,
+            config.perception_source,
+            detector,
             load_calibration(config.perception_homography, config.perception_metres_per_pixel),
-            PerceptionConfig(max_frames=config.perception_max_frames),
-            keep_dir=config.state_dir / "perception" if config.perception_keep_files else None,
+            config.perception_fps,
         )
-    return synthetic_shard(config.shard_index, config.num_shards, config.data_seed)
+        return PerceptionProvider(source, calibration, PerceptionConfig(max_frames=config.perception_max_frames), keep_dir)
+    shard: AnnotationShard
+    if config.dataset == "ethucy":
+        assert config.data_path is not None
+        shard = files_shard(config.data_path, config.shard_index, config.num_shards)
+    else:
+        shard = synthetic_shard(config.shard_index, config.num_shards, config.data_seed)
+    if not config.perceive_shard:
+        return shard
+    top_down = load_calibration(None, config.perceive_shard_metres_per_pixel)
+    return PerceivedShardProvider(shard, top_down.world_from_image, keep_dir=keep_dir)
 
 
 def run(args: argparse.Namespace) -> int:

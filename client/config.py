@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -26,9 +27,23 @@ class ClientConfig:
     shard_index: int = setting(0, "which shard of the data this vehicle holds")
     num_shards: int = setting(1, "how many shards the data is split into")
     data_seed: int = setting(0, "seed of the synthetic crowds")
-    perception_source_kind: SourceKind = setting("video", "what perception_source is: video, camera index, images folder, det.txt")
+    perceive_shard: bool = setting(
+        False,
+        "a simulated vehicle: train on its shard (synthetic or ethucy) as seen through a virtual top-down camera, "
+        "emulated detections → SORT → trajectories, instead of on the annotations themselves",
+    )
+    perceive_shard_metres_per_pixel: float = setting(
+        0.025, "scale of perceive_shard's virtual top-down camera (0.025: a 1.75 m person is 70 px tall)"
+    )
+    perception_source_kind: SourceKind = setting(
+        "video",
+        "what perception_source is: video, camera index, images folder, det.txt, "
+        "or emulated (ETH/UCY-format world rows seen by a virtual camera)",
+    )
     perception_source: str | None = setting(None, "the recording or camera the vehicle perceives (dataset=perception)")
-    perception_fps: float | None = setting(None, "frames per second of the source; needed for images and det, overrides a video's own")
+    perception_fps: float | None = setting(
+        None, "frames per second of the source; needed for images and det, overrides a video's own; emulated: 25 if None"
+    )
     perception_max_frames: int | None = setting(None, "perceive at most this many frames (a camera needs it: the run must end)")
     perception_detector: DetectorKind | None = setting(None, "detector kind; None: from perception_model's suffix (.onnx, .cfg)")
     perception_model: Path | None = setting(None, "YOLO11 .onnx export, or Darknet .cfg (with perception_weights)")
@@ -36,7 +51,9 @@ class ClientConfig:
     perception_input_size_px: int | None = setting(None, "detector input side in pixels; None: the model's own")
     perception_homography: Path | None = setting(None, "image→world homography (ETH/UCY H.txt layout): trajectories in metres")
     perception_metres_per_pixel: float | None = setting(None, "scale of a top-down camera, instead of perception_homography")
-    perception_keep_files: bool = setting(False, "also write tracks and trajectories to state_dir/perception (never sent anywhere)")
+    perception_keep_files: bool = setting(
+        False, "also write tracks and trajectories to state_dir/perception, with perceive_shard too (never sent anywhere)"
+    )
     train_seed: int = setting(0, "seed of local batch order")
     long_poll_s: float = setting(20.0, "longest wait of one task pull")
     time_budget_fraction: float = setting(0.8, "share of a round's remaining time spent training; the rest is for the upload")
@@ -67,6 +84,15 @@ class ClientConfig:
         require(
             self.perception_source_kind != "camera" or self.perception_max_frames is not None,
             "a camera source needs perception_max_frames",
+        )
+        require(
+            not self.perceive_shard or self.dataset != "perception",
+            "perceive_shard perceives a simulated vehicle's shard (dataset=synthetic or ethucy); "
+            "dataset=perception already trains on what the camera saw",
+        )
+        require(
+            math.isfinite(self.perceive_shard_metres_per_pixel) and self.perceive_shard_metres_per_pixel > 0,
+            "perceive_shard_metres_per_pixel must be positive and finite",
         )
         require(self.long_poll_s > 0, "long_poll_s must be > 0")
         require(0.0 < self.time_budget_fraction <= 1.0, "time_budget_fraction must be in (0, 1]")

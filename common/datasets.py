@@ -8,10 +8,11 @@ windows are cut from each part separately so none straddles the split.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -47,6 +48,32 @@ class DatasetProvider(Protocol):
     def test_windows(self) -> list[SceneWindow]: ...
 
 
+class SceneRows(NamedTuple):
+    """One scene's annotation rows ``frame agent_id x_m y_m`` (ETH/UCY layout), before windowing."""
+
+    scene: str
+    rows: np.ndarray
+
+
+Split = Literal["train", "test"]
+RowSplits = tuple[list[SceneRows], list[SceneRows]]  # the train scenes' rows, the test scenes' rows
+
+
+@runtime_checkable
+class AnnotationShard(DatasetProvider, Protocol):
+    """A provider cutting its windows from annotation rows that it also hands out, so that a
+    simulated vehicle can pass them through its perception chain instead."""
+
+    @property
+    def description(self) -> str:
+        """What the shard holds, for error messages."""
+        ...
+
+    def row_splits(self) -> RowSplits:
+        """The rows the train and the test windows are cut from; no test row lies in training time."""
+        ...
+
+
 def time_slice(rows: np.ndarray, start_fraction: float, stop_fraction: float) -> np.ndarray:
     """Rows whose frame lies in ``[start, stop)`` fractions of the rows' time span.
 
@@ -62,12 +89,21 @@ def time_slice(rows: np.ndarray, start_fraction: float, stop_fraction: float) ->
     return rows[above & below]
 
 
+def split_scene_by_time(part: SceneRows) -> tuple[SceneRows, SceneRows]:
+    """The rows of the first ``TRAIN_FRACTION`` of the scene's time span and of the rest."""
+    train, test = time_slice(part.rows, 0.0, TRAIN_FRACTION), time_slice(part.rows, TRAIN_FRACTION, 1.0)
+    return SceneRows(part.scene, train), SceneRows(part.scene, test)
+
+
+def annotation_windows(part: SceneRows, split: Split) -> list[SceneWindow]:
+    """The windows of annotation rows as they are; train and test rows are cut alike."""
+    return windows_from_rows(part.rows, part.scene)
+
+
 def split_by_time(rows: np.ndarray, scene: str) -> tuple[list[SceneWindow], list[SceneWindow]]:
     """Windows of the first ``TRAIN_FRACTION`` of the time span and of the rest."""
-    return (
-        windows_from_rows(time_slice(rows, 0.0, TRAIN_FRACTION), scene),
-        windows_from_rows(time_slice(rows, TRAIN_FRACTION, 1.0), scene),
-    )
+    train, test = split_scene_by_time(SceneRows(scene, rows))
+    return annotation_windows(train, "train"), annotation_windows(test, "test")
 
 
 def _check_shard(index: int, num_clients: int) -> None:
@@ -81,6 +117,19 @@ def require_windows(windows: list[SceneWindow], split: str, source: str) -> list
             f"{source} yields no {split} window: no agent is present at {SEQ_LEN} consecutive frames"
         )
     return windows
+
+
+SceneWindower = Callable[[SceneRows, Split], list[SceneWindow]]
+
+
+def windows_of_splits(
+    splits: RowSplits, source: str, windows_of: SceneWindower = annotation_windows
+) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    """The train and the test windows of every scene's rows; an error when either has none."""
+    train_parts, test_parts = splits
+    train = [window for part in train_parts for window in windows_of(part, "train")]
+    test = [window for part in test_parts for window in windows_of(part, "test")]
+    return require_windows(train, "train", source), require_windows(test, "test", source)
 
 
 class SyntheticCrowdProvider:
@@ -101,12 +150,19 @@ class SyntheticCrowdProvider:
     def domain(self) -> str:
         return self._domain
 
+    @property
+    def description(self) -> str:
+        return f"synthetic {self._domain} scene of {self.duration_s:g} s (seed {self.seed})"
+
+    def row_splits(self) -> RowSplits:
+        """The simulated scene's rows, cut by time; simulated anew on each call."""
+        rows = simulate_crowd(self._domain, self.duration_s, self.seed)
+        train, test = split_scene_by_time(SceneRows(f"{self._domain}-seed{self.seed}", rows))
+        return [train], [test]
+
     @cached_property
     def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
-        scene = f"{self._domain}-seed{self.seed}"
-        train, test = split_by_time(simulate_crowd(self._domain, self.duration_s, self.seed), scene)
-        source = f"synthetic {self._domain} scene of {self.duration_s:g} s (seed {self.seed})"
-        return require_windows(train, "train", source), require_windows(test, "test", source)
+        return windows_of_splits(self.row_splits(), self.description)
 
     def train_windows(self) -> list[SceneWindow]:
         return self._splits[0]
@@ -123,8 +179,10 @@ class _FileSlice:
     start_fraction: float = 0.0
     stop_fraction: float = 1.0
 
-    def rows(self) -> np.ndarray:
-        return time_slice(read_ethucy_file(self.path), self.start_fraction, self.stop_fraction)
+    def rows(self) -> SceneRows:
+        """The slice's rows; the scene is named by the file."""
+        rows = time_slice(read_ethucy_file(self.path), self.start_fraction, self.stop_fraction)
+        return SceneRows(self.path.stem, rows)
 
 
 def _deal(files: list[Path], index: int, num_clients: int) -> list[_FileSlice]:
@@ -132,10 +190,6 @@ def _deal(files: list[Path], index: int, num_clients: int) -> list[_FileSlice]:
     if len(files) >= num_clients:
         return [_FileSlice(path) for path in files[index::num_clients]]
     return [_FileSlice(path, index / num_clients, (index + 1) / num_clients) for path in files]
-
-
-def _windows_of(parts: list[_FileSlice]) -> list[SceneWindow]:
-    return [window for part in parts for window in windows_from_rows(part.rows(), part.path.stem)]
 
 
 class EthUcyFilesProvider:
@@ -149,7 +203,7 @@ class EthUcyFilesProvider:
     def __init__(self, path: str | Path, shard_index: int = 0, num_shards: int = 1) -> None:
         _check_shard(shard_index, num_shards)
         root = Path(path)
-        self._source = f"{root}" if num_shards == 1 else f"shard {shard_index} of {num_shards} of {root}"
+        self._description = f"{root}" if num_shards == 1 else f"shard {shard_index} of {num_shards} of {root}"
         self._domain = root.name if root.is_dir() else root.stem
         self._test_parts: list[_FileSlice] | None = None  # None: test on the end of each part
         if (root / "train").is_dir() and (root / "test").is_dir():
@@ -163,15 +217,20 @@ class EthUcyFilesProvider:
     def domain(self) -> str:
         return self._domain
 
+    @property
+    def description(self) -> str:
+        return self._description
+
+    def row_splits(self) -> RowSplits:
+        """Each part's rows, cut by time unless the folder has its own test split; read on each call."""
+        if self._test_parts is None:
+            halves = [split_scene_by_time(part.rows()) for part in self._parts]
+            return [train for train, _ in halves], [test for _, test in halves]
+        return [part.rows() for part in self._parts], [part.rows() for part in self._test_parts]
+
     @cached_property
     def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
-        if self._test_parts is None:
-            parts = [split_by_time(part.rows(), part.path.stem) for part in self._parts]
-            train = [window for part_train, _ in parts for window in part_train]
-            test = [window for _, part_test in parts for window in part_test]
-        else:
-            train, test = _windows_of(self._parts), _windows_of(self._test_parts)
-        return require_windows(train, "train", self._source), require_windows(test, "test", self._source)
+        return windows_of_splits(self.row_splits(), self._description)
 
     def train_windows(self) -> list[SceneWindow]:
         return self._splits[0]

@@ -6,7 +6,8 @@ as what a real camera sees:
 - pixels: a video file or a camera (``cv2.VideoCapture``), or a folder of images, each frame
   going through a detector (``fedvru.perception.detection``);
 - detections without pixels: a MOTChallenge ``det.txt`` replayed, or detections emulated from
-  annotations (``fedvru.perception.emulation``), ETH/UCY world rows or SDD pixel boxes.
+  annotations (``fedvru.perception.emulation``), ETH/UCY world rows or SDD pixel boxes. A
+  simulated vehicle's shard takes this way too (``PerceivedShardProvider``).
 
 Per frame, cyclist flags are taken on all boxes, then only person boxes are tracked (a bicycle
 tracked on its own would duplicate its rider's trajectory) and each reported track votes on
@@ -39,11 +40,17 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fedvru.common.datasets import require_windows, split_by_time
-from fedvru.common.ethucy import infer_frame_step, windows_from_rows, write_ethucy_file
+from fedvru.common.datasets import AnnotationShard, SceneRows, Split, require_windows, split_by_time, windows_of_splits
+from fedvru.common.ethucy import (
+    TrajectoryFileError,
+    infer_frame_step,
+    read_ethucy_file,
+    windows_from_rows,
+    write_ethucy_file,
+)
 from fedvru.common.files import atomic_write
 from fedvru.common.sdd import label_windows
-from fedvru.common.windows import SceneWindow
+from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 from fedvru.perception.detection import (
     COCO_PERSON,
     CYCLIST,
@@ -74,8 +81,8 @@ VRU_LABELS: tuple[str, ...] = (PEDESTRIAN, CYCLIST)
 IMAGE_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff")
 ETHUCY_VIDEO_FPS = 25.0  # ETH/UCY number their annotations by the frames of 25 frames/s videos
 
-SourceKind = Literal["video", "camera", "images", "det"]
-SOURCE_KINDS: tuple[SourceKind, ...] = ("video", "camera", "images", "det")
+SourceKind = Literal["video", "camera", "images", "det", "emulated"]
+SOURCE_KINDS: tuple[SourceKind, ...] = ("video", "camera", "images", "det", "emulated")
 Units = Literal["m", "px"]
 PreviewMode = Literal["video", "frames", "none"]
 PREVIEW_MODES: tuple[PreviewMode, ...] = ("video", "frames", "none")
@@ -310,23 +317,27 @@ def emulated_world_source(
 ) -> tuple[EmulatedSource, Calibration]:
     """World rows ``frame agent x_m y_m`` (ETH/UCY) as a virtual camera's detections, and its calibration.
 
-    Annotations at 2.5 Hz are too sparse for SORT (a walker moves most of a box width between
-    them, so IoU association fails), so each agent is first interpolated at every camera frame
-    between consecutive annotations (``camera_fps`` is the rate the frame numbers count; gaps
-    longer than the annotation step are not bridged). The data sets' homographies disagree on
-    pixel conventions (ETH's take row, column; UCY's are centred on the image), so the camera is
+    The rows are annotations at 2.5 Hz, whatever their frame step (10 in ETH/UCY and the
+    synthetic crowds: frames of a 25 frames/s video), so frame ``step × k`` is at ``0.4 k`` s and
+    the trajectories come out in that numbering. Annotations that sparse defeat SORT (a walker
+    moves most of a box width between them, so IoU association fails), so each agent is first
+    interpolated at every frame of the virtual camera, ``camera_fps``, between consecutive
+    annotations (longer gaps are not bridged). The data sets' homographies disagree on pixel
+    conventions (ETH's take row, column; UCY's are centred on the image), so the camera is
     virtual: the frame is the smallest one holding every box, and the returned calibration, for
     building the trajectories, is the given homography shifted to that frame.
     """
+    _checked_fps(camera_fps)
     rows = np.asarray(rows, dtype=np.float64)
     if rows.ndim != 2 or rows.shape[1] < 4 or len(rows) == 0:
         raise ValueError(f"rows must be a non-empty (N, >=4) frame, agent_id, x_m, y_m array; got shape {rows.shape}")
-    annotation_step_s = infer_frame_step(rows[:, 0]) / camera_fps
+    annotation_step_s = 1.0 / FRAME_RATE_HZ
+    numbering_fps = infer_frame_step(rows[:, 0]) * FRAME_RATE_HZ  # the rate the frame numbers count
     dense = []
     for agent in np.unique(rows[:, 1]):
         own = rows[rows[:, 1] == agent]
         own = own[np.argsort(own[:, 0])]
-        for segment in resample(own[:, 0] / camera_fps, own[:, 2:4], camera_fps, annotation_step_s):
+        for segment in resample(own[:, 0] / numbering_fps, own[:, 2:4], camera_fps, annotation_step_s):
             dense.append(np.column_stack((segment.steps, np.full(segment.steps.size, agent), segment.xy_m)))
     dense_rows = np.concatenate(dense)
     pixels, px_per_m = image_points(world_from_image, dense_rows[:, 2:4])
@@ -341,6 +352,27 @@ def emulated_world_source(
     first, last = int(dense_rows[:, 0].min()), int(dense_rows[:, 0].max())
     emulated = emulate_from_world(dense_rows, shifted, width_px, height_px, config, frame_ids=range(first, last + 1))
     return EmulatedSource(emulated, camera_fps, name), Calibration(shifted, "m")
+
+
+def emulated_file_source(
+    path: Path,
+    calibration: Calibration,
+    camera_fps: float = ETHUCY_VIDEO_FPS,
+    config: EmulatorConfig = EmulatorConfig(),
+) -> tuple[EmulatedSource, Calibration]:
+    """An ETH/UCY-format file seen by a virtual camera whose image→world mapping is ``calibration``.
+
+    The rows are metres, so a camera without a metric calibration could not place them.
+    """
+    if calibration.units != "m":
+        raise ValueError(
+            f"emulating detections from {path} needs the virtual camera's calibration, "
+            "a homography or a metres-per-pixel scale: its rows are world metres"
+        )
+    rows = read_ethucy_file(path)
+    if len(rows) == 0:
+        raise TrajectoryFileError(f"{path} holds no frame ped_id x y rows to emulate detections from")
+    return emulated_world_source(rows, calibration.world_from_image, path.stem, camera_fps, config)
 
 
 def detector_spec(
@@ -380,30 +412,43 @@ def detector_spec(
 
 
 def open_source(
-    kind: SourceKind, location: str | Path, detector: DetectorSpec | None, fps: float | None = None
-) -> FrameSource:
-    """The source a kind and location name: a video file, a camera index, an image folder, a det.txt.
+    kind: SourceKind,
+    location: str | Path,
+    detector: DetectorSpec | None,
+    calibration: Calibration,
+    fps: float | None = None,
+    emulator: EmulatorConfig = EmulatorConfig(),
+) -> tuple[FrameSource, Calibration]:
+    """The source a kind and location name, and the calibration its trajectories are built with.
 
-    Sources with pixels need a detector and load it now, so a missing model fails before any frame.
+    A video file, a camera index, an image folder, a det.txt, or an ETH/UCY-format file whose
+    detections are emulated (``emulator``; ``fps`` is then the virtual camera's, by default
+    ETH/UCY's video rate). Only an emulated source changes the calibration: its virtual camera
+    frames the rows. Sources with pixels need a detector and load it now, so a missing model
+    fails before any frame.
     """
-    if kind == "det":
+    if kind in ("det", "emulated"):
         if detector is not None:
-            raise ValueError("a det.txt replay brings its own detections: a detector does not apply")
-        return MotReplaySource(Path(location), fps)
+            what = "a det.txt replay" if kind == "det" else "an emulated source"
+            raise ValueError(f"{what} brings its own detections: a detector does not apply")
+        if kind == "emulated":
+            camera_fps = ETHUCY_VIDEO_FPS if fps is None else fps
+            return emulated_file_source(Path(location), calibration, camera_fps, emulator)
+        return MotReplaySource(Path(location), fps), calibration
     if kind not in SOURCE_KINDS:
         raise ValueError(f"unknown source kind {kind!r}; expected one of {SOURCE_KINDS}")
     if detector is None:
         raise ValueError(f"a {kind} source needs a detector: a model (.onnx, or Darknet .cfg + .weights) or hog")
     loaded = load_detector(detector)
     if kind == "images":
-        return ImageFolderSource(Path(location), loaded, fps)
+        return ImageFolderSource(Path(location), loaded, fps), calibration
     if kind == "camera":
         try:
             index = int(location)
         except ValueError:
             raise ValueError(f"a camera is named by its index (0, 1, ...), got {location!r}") from None
-        return CaptureSource(index, loaded, fps)
-    return CaptureSource(Path(location), loaded, fps)
+        return CaptureSource(index, loaded, fps), calibration
+    return CaptureSource(Path(location), loaded, fps), calibration
 
 
 @dataclass(frozen=True)
@@ -652,6 +697,24 @@ class PreviewWriter:
             self._video.release()
 
 
+def perceive_on_vehicle(
+    source: FrameSource, calibration: Calibration, config: PerceptionConfig, keep_dir: Path | None
+) -> PerceptionResult:
+    """One quiet run of the chain for a client, logged, and written to ``keep_dir`` when given."""
+    result = run_perception(source, calibration, config, progress=False)
+    logger.info(
+        "perceived %d frames of %s at %.1f frames/s: %d tracks, %d trajectories",
+        result.num_frames,
+        result.scene,
+        result.frames_per_s,
+        len(result.labels_by_track),
+        len(result.trajectory_labels),
+    )
+    if keep_dir is not None:
+        write_perception_files(keep_dir, result)
+    return result
+
+
 class PerceptionProvider:
     """A vehicle's client data from what its camera saw: the chain runs once, on first use.
 
@@ -679,18 +742,7 @@ class PerceptionProvider:
 
     @cached_property
     def result(self) -> PerceptionResult:
-        result = run_perception(self.source, self.calibration, self.config, progress=False)
-        logger.info(
-            "perceived %d frames of %s at %.1f frames/s: %d tracks, %d trajectories",
-            result.num_frames,
-            result.scene,
-            result.frames_per_s,
-            len(result.labels_by_track),
-            len(result.trajectory_labels),
-        )
-        if self.keep_dir is not None:
-            write_perception_files(self.keep_dir, result)
-        return result
+        return perceive_on_vehicle(self.source, self.calibration, self.config, self.keep_dir)
 
     @cached_property
     def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
@@ -701,6 +753,52 @@ class PerceptionProvider:
             require_windows(label_windows(train, result.trajectory_labels), "train", source),
             require_windows(label_windows(test, result.trajectory_labels), "test", source),
         )
+
+    def train_windows(self) -> list[SceneWindow]:
+        return self._splits[0]
+
+    def test_windows(self) -> list[SceneWindow]:
+        return self._splits[1]
+
+
+@dataclass(eq=False)
+class PerceivedShardProvider:
+    """A simulated vehicle's shard as its camera would have seen it: emulated detections of the
+    annotations through a virtual camera → SORT → trajectories, so it trains on the same chain's
+    output as a real vehicle does; the chain runs once, on first use.
+
+    Each scene's train rows and test rows are perceived apart (the tracker never runs across the
+    split), so no test window holds anything of training time. With ``keep_dir`` each run's files
+    are also written to ``keep_dir/<scene>-<split>``.
+    """
+
+    shard: AnnotationShard
+    world_from_image: np.ndarray  # 3×3 image→world homography of the virtual camera, metres
+    camera_fps: float = ETHUCY_VIDEO_FPS
+    emulator: EmulatorConfig = EmulatorConfig()
+    config: PerceptionConfig = PerceptionConfig()
+    keep_dir: Path | None = None
+
+    def __post_init__(self) -> None:
+        _checked_fps(self.camera_fps)  # at construction, not at first use
+
+    @property
+    def domain(self) -> str:
+        return self.shard.domain
+
+    def _perceived_windows(self, part: SceneRows, split: Split) -> list[SceneWindow]:
+        if np.unique(part.rows[:, 0]).size < SEQ_LEN:
+            return []  # fewer instants than one window spans: nothing to perceive
+        source, calibration = emulated_world_source(
+            part.rows, self.world_from_image, part.scene, self.camera_fps, self.emulator
+        )
+        keep_dir = None if self.keep_dir is None else self.keep_dir / f"{part.scene}-{split}"
+        return perceive_on_vehicle(source, calibration, self.config, keep_dir).windows()
+
+    @cached_property
+    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+        source = f"perception of {self.shard.description}"
+        return windows_of_splits(self.shard.row_splits(), source, self._perceived_windows)
 
     def train_windows(self) -> list[SceneWindow]:
         return self._splits[0]

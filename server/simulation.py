@@ -1,7 +1,9 @@
 """Simulate a fleet on this machine: one server and N vehicle processes over real gRPC on loopback.
 
 Each vehicle holds its own non-IID shard (one synthetic domain each, or a slice of a folder of
-ETH/UCY files). Slow vehicles and dropouts can be configured so that stragglers and partial
+ETH/UCY files). With ``--perceive-shards`` each vehicle trains on its shard as its perception
+chain would have delivered it (emulated detections → SORT → trajectories), not on the
+annotations. Slow vehicles and dropouts can be configured so that stragglers and partial
 participation show in the per-round table and in ``history.json``.
 
 The fleet runs the way real vehicles do, with TLS and a bearer token per vehicle: a development
@@ -55,6 +57,7 @@ class SimulationPlan:
     max_slowdown: float
     dropout_probability: float
     eval_every: int
+    perceive_shards: bool
 
     def slowdown_of(self, index: int) -> float:
         """Vehicles get evenly spread slowdowns from 1 (the fastest) to ``max_slowdown``."""
@@ -78,6 +81,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-slowdown", type=float, default=1.0, help="slowest vehicle is this many times slower (default: 1)")
     parser.add_argument("--dropout", type=float, default=0.0, help="probability a vehicle drops a task (default: 0)")
     parser.add_argument("--eval-every", type=int, default=1, help="federated evaluation every N rounds (default: 1)")
+    parser.add_argument(
+        "--perceive-shards",
+        action="store_true",
+        help="vehicles train on their shards run through emulated detections, SORT and trajectory building",
+    )
 
 
 def _free_port() -> int:
@@ -166,6 +174,8 @@ def client_command(plan: SimulationPlan, index: int, address: str, pki: DevPki) 
     ]
     if plan.data is not None:
         command += ["--dataset=ethucy", f"--data-path={plan.data}"]
+    if plan.perceive_shards:
+        command.append("--perceive-shard")
     return command
 
 
@@ -235,10 +245,10 @@ def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
     return history
 
 
-def run(args: argparse.Namespace) -> int:
+def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
     if args.clients < 1 or args.rounds < 1:
         raise ValueError("--clients and --rounds must be >= 1")
-    plan = SimulationPlan(
+    return SimulationPlan(
         clients=args.clients,
         rounds=args.rounds,
         out_dir=args.out,
@@ -253,6 +263,11 @@ def run(args: argparse.Namespace) -> int:
         max_slowdown=args.max_slowdown,
         dropout_probability=args.dropout,
         eval_every=args.eval_every,
+        perceive_shards=args.perceive_shards,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    plan = plan_from_args(args)
     history = simulate(plan)
     return 0 if len(history) == plan.rounds else 1
