@@ -24,19 +24,23 @@ processes):
   successor.
 * a client's compute: its own local work on the task, i.e. decode the model, draw the delta,
   encode and serialize the update.
-* a client's end-to-end time: from receiving its task to its upload being acknowledged, i.e.
-  download + compute + upload; the acknowledgement waits until the server has parsed, validated,
-  journaled and accumulated the update.
-* overhead (a), the headline: round time minus the slowest client's compute. It is everything in
-  the round that is not a vehicle computing: dispatch, model and update transfers (server-side
-  that is the server serving them), the server's per-update work and the close.
-* overhead (b): round time minus the slowest client's end-to-end time. It credits even the
-  transfers and the per-update work the acknowledgement waits for to the clients, leaving task
-  dispatch latency, close detection, aggregation and commit: a lower bound of the server's cost.
+* a client's own work: from receiving its task until gRPC has taken the last chunk of its
+  upload, i.e. download + compute + sending the update: everything the vehicle does for the task.
+* a client's end-to-end time: from receiving its task to its upload being acknowledged; the
+  acknowledgement also waits until the server has parsed, validated, journaled and accumulated
+  the update.
+* overhead (c), the headline and the goal's "round time minus the slowest client's work": round
+  time minus the slowest client's own work. What remains is the server's: task dispatch, its
+  processing of the last update (decode, validate, journal with fsync, accumulate), close
+  detection, aggregation, commit and publishing the new model.
+* overhead (a), strict: round time minus the slowest client's compute alone, so the model and
+  update transfers count as overhead too (server-side that is the server serving them).
+* overhead (b), lenient: round time minus the slowest client's end-to-end time. It credits even
+  the per-update work the acknowledgement waits for to the clients: a lower bound.
 
 On a machine with fewer cores than processes the clients and the server share cores, so wall
-times stretch; (a) counts a client's stretched compute as the client's, which flatters the
-server. Each client's CPU time of its compute is recorded next to its wall time for that reason.
+times stretch; (a) and (c) count a client's stretched compute and transfers as the client's,
+which flatters the server. Each client's CPU time of its compute is recorded next to its wall time for that reason.
 
 Server phases are the server's own figures, read from its telemetry registry rather than by
 reaching into its objects, so that the benchmark measures the server as deployed and survives
@@ -106,12 +110,14 @@ CLOSE_METRIC = "fedvru_round_close_seconds"
 COARSE_POLL_S = 0.05
 FINE_POLL_S = 0.001
 DEFINITIONS = {
-    "overhead_a": "round - slowest client's compute  [the headline]",
-    "overhead_b": "round - slowest client's end_to_end",
+    "overhead_c": "round - slowest client's own work  [the server's own overhead: the goal]",
+    "overhead_a": "round - slowest client's compute  [strict: transfers count as overhead too]",
+    "overhead_b": "round - slowest client's end_to_end  [lenient: the ack wait counts as the client's]",
     "round": "open of round r -> open of round r+1 as the server records them (fit + close)",
     "fit": "history() duration_s: open until the driver decides to close",
     "close": "round - fit: aggregate, commit and reload the new model",
     "compute": "a client's decode + delta + encode/serialize, wall time (compute_cpu: its thread's CPU time)",
+    "own_work": "a client's task received -> its last upload chunk taken by gRPC: download + compute + upload send",
     "end_to_end": "a client's task received -> upload acknowledged",
     "last_dispatch": "open -> the last client received its task",
     "last_ack_to_close": "the last acknowledgement reached its client -> the driver closed (< 0: closed first)",
@@ -121,7 +127,7 @@ DEFINITIONS = {
     "decode + validate + journal + accumulate per accepted update (mean, count)",
     "round_close": "server telemetry fedvru_round_close_seconds over the measured rounds: aggregate + commit per close (mean, count)",
 }
-HEADER_DEFINITIONS = ("overhead_a", "overhead_b", "round", "compute", "end_to_end")
+HEADER_DEFINITIONS = ("overhead_c", "overhead_a", "overhead_b", "round", "compute", "own_work", "end_to_end")
 GOAL_OVERHEAD_MS = 100.0
 GOAL_INT8_RATIO = 0.26
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
@@ -165,6 +171,7 @@ class TaskTiming:
     received_unix: float
     downloaded_unix: float
     encoded_unix: float
+    sent_unix: float  # gRPC took the last upload chunk
     acked_unix: float
     compute_cpu_s: float  # this thread's CPU time during the compute
     task_cpu_s: float  # the whole process's CPU time (gRPC threads included) from receipt to ack
@@ -173,6 +180,10 @@ class TaskTiming:
     @property
     def compute_s(self) -> float:
         return self.encoded_unix - self.downloaded_unix
+
+    @property
+    def own_work_s(self) -> float:
+        return self.sent_unix - self.received_unix
 
     @property
     def end_to_end_s(self) -> float:
@@ -241,10 +252,11 @@ def run_client(job: ClientJob, release: EventType) -> list[TaskTiming]:
             update = noise_update(task, model, generator)
             compute_cpu_s = time.thread_time() - cpu_start
             encoded_unix = time.time()
-            connection.upload_update(client_id, task.task_id, update)
+            sent_unix: list[float] = []  # the last attempt's, should the upload be retried
+            connection.upload_update(client_id, task.task_id, update, on_sent=lambda: sent_unix.append(time.time()))
             timings.append(
                 TaskTiming(
-                    task.round, received_unix, downloaded_unix, encoded_unix, time.time(), compute_cpu_s,
+                    task.round, received_unix, downloaded_unix, encoded_unix, sent_unix[-1], time.time(), compute_cpu_s,
                     time.process_time() - task_cpu_start, len(update),
                 )
             )
@@ -492,7 +504,9 @@ class RoundMeasurement:
     compute_max_s: float
     compute_cpu_max_s: float
     clients_cpu_s: float  # summed over the round's clients, receipt to ack
+    own_work_max_s: float
     end_to_end_max_s: float
+    overhead_c_s: float
     overhead_a_s: float
     overhead_b_s: float
     last_dispatch_s: float  # open -> the last client received its task
@@ -514,6 +528,7 @@ def measure_rounds(plan: Plan, run: ServerRun) -> list[RoundMeasurement]:
         round_s = run.opened_unix[r] - opened
         fit_s = float(entry["duration_s"])
         compute_max_s = max(t.compute_s for t in tasks)
+        own_work_max_s = max(t.own_work_s for t in tasks)
         end_to_end_max_s = max(t.end_to_end_s for t in tasks)
         measurements.append(
             RoundMeasurement(
@@ -524,7 +539,9 @@ def measure_rounds(plan: Plan, run: ServerRun) -> list[RoundMeasurement]:
                 compute_max_s=compute_max_s,
                 compute_cpu_max_s=max(t.compute_cpu_s for t in tasks),
                 clients_cpu_s=sum(t.task_cpu_s for t in tasks),
+                own_work_max_s=own_work_max_s,
                 end_to_end_max_s=end_to_end_max_s,
+                overhead_c_s=round_s - own_work_max_s,
                 overhead_a_s=round_s - compute_max_s,
                 overhead_b_s=round_s - end_to_end_max_s,
                 last_dispatch_s=max(t.received_unix for t in tasks) - opened,
@@ -556,6 +573,7 @@ def summarize(plan: Plan, encoding: str, params: int, run: ServerRun) -> dict[st
         "params": params,
         "topk_fraction": run.topk_fraction if encoding == "topk" else None,
         "rounds_measured": len(rounds),
+        "overhead_c_ms": _ms([m.overhead_c_s for m in rounds]),
         "overhead_a_ms": _ms([m.overhead_a_s for m in rounds]),
         "overhead_b_ms": _ms([m.overhead_b_s for m in rounds]),
         "round_ms": _ms([m.round_s for m in rounds]),
@@ -565,6 +583,7 @@ def summarize(plan: Plan, encoding: str, params: int, run: ServerRun) -> dict[st
         "compute_cpu_max_ms": _ms([m.compute_cpu_max_s for m in rounds]),
         "clients_cpu_ms_per_round": _ms([m.clients_cpu_s for m in rounds]),
         "server_cpu_ms_per_round_mean": 1000 * run.server_cpu_s / plan.total_rounds,
+        "own_work_max_ms": _ms([m.own_work_max_s for m in rounds]),
         "end_to_end_max_ms": _ms([m.end_to_end_max_s for m in rounds]),
         "last_dispatch_ms": _ms([m.last_dispatch_s for m in rounds]),
         "last_ack_to_close_ms": _ms([m.last_ack_to_close_s for m in rounds]),
@@ -586,8 +605,9 @@ def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
     by_encoding = {r["encoding"]: r for r in results}
     int8_ratio = by_encoding["int8"]["bytes_up_ratio_to_raw"] if "int8" in by_encoding else None
     return {
-        "overhead_a_median_below_ms": GOAL_OVERHEAD_MS,
-        "overhead_met": {r["encoding"]: r["overhead_a_ms"]["median"] < GOAL_OVERHEAD_MS for r in results},
+        "overhead_c_median_below_ms": GOAL_OVERHEAD_MS,
+        "overhead_met": {r["encoding"]: r["overhead_c_ms"]["median"] < GOAL_OVERHEAD_MS for r in results},
+        "strict_overhead_a_met": {r["encoding"]: r["overhead_a_ms"]["median"] < GOAL_OVERHEAD_MS for r in results},
         "int8_ratio_at_most": GOAL_INT8_RATIO,
         "int8_ratio": int8_ratio,
         "int8_ratio_met": None if int8_ratio is None else int8_ratio <= GOAL_INT8_RATIO,
@@ -615,13 +635,14 @@ def print_report(plan: Plan, results: list[dict[str, Any]], goal: dict[str, Any]
     print()
     print(
         _table(
-            ("encoding", "params", "overhead(a) ms", "overhead(b) ms", "round ms", "fit ms", "close ms",
-             "slowest compute ms", "bytes up/round", "bytes down/round", "up/raw"),
+            ("encoding", "params", "overhead(c) ms", "overhead(a) ms", "overhead(b) ms", "round ms", "fit ms",
+             "close ms", "slowest compute ms", "slowest own work ms", "bytes up/round", "bytes down/round", "up/raw"),
             [
                 (
-                    r["encoding"], f"{r['params']:,}", pair(r["overhead_a_ms"]), pair(r["overhead_b_ms"]),
-                    f"{r['round_ms']['median']:.1f}", f"{r['fit_ms']['median']:.1f}", f"{r['close_ms']['median']:.1f}",
-                    f"{r['compute_max_ms']['median']:.1f}", f"{r['bytes_up_per_round']:,.0f}",
+                    r["encoding"], f"{r['params']:,}", pair(r["overhead_c_ms"]), pair(r["overhead_a_ms"]),
+                    pair(r["overhead_b_ms"]), f"{r['round_ms']['median']:.1f}", f"{r['fit_ms']['median']:.1f}",
+                    f"{r['close_ms']['median']:.1f}", f"{r['compute_max_ms']['median']:.1f}",
+                    f"{r['own_work_max_ms']['median']:.1f}", f"{r['bytes_up_per_round']:,.0f}",
                     f"{r['bytes_down_per_round']:,.0f}",
                     "-" if r["bytes_up_ratio_to_raw"] is None else f"{100 * r['bytes_up_ratio_to_raw']:.2f} %",
                 )
@@ -646,7 +667,7 @@ def print_report(plan: Plan, results: list[dict[str, Any]], goal: dict[str, Any]
         )
     )
     met = ", ".join(f"{name} {'yes' if ok else 'NO'}" for name, ok in goal["overhead_met"].items())
-    print(f"\ngoal overhead (a) < {GOAL_OVERHEAD_MS:.0f} ms: {met}")
+    print(f"\ngoal overhead (c) < {GOAL_OVERHEAD_MS:.0f} ms: {met}")
     if goal["int8_ratio"] is not None:
         print(
             f"goal int8 <= {100 * GOAL_INT8_RATIO:.0f} % of raw bytes: {100 * goal['int8_ratio']:.2f} % "

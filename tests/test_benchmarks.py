@@ -28,13 +28,16 @@ def test_round_overhead_quick(tmp_path: Path) -> None:
     for entry in by_encoding.values():
         assert entry["rounds_measured"] == 2
         assert entry["bytes_up_per_round"] > 0 and entry["bytes_down_per_round"] > 0
-        for timing in ("round_ms", "fit_ms", "compute_max_ms", "end_to_end_max_ms"):
+        for timing in ("round_ms", "fit_ms", "compute_max_ms", "own_work_max_ms", "end_to_end_max_ms"):
             assert entry[timing]["median"] > 0, timing
+        for measured in entry["rounds"]:  # a client's phases nest: compute within own work within end to end
+            assert measured["compute_max_s"] <= measured["own_work_max_s"] <= measured["end_to_end_max_s"]
+            assert measured["overhead_b_s"] <= measured["overhead_c_s"] <= measured["overhead_a_s"]
         # the server's own telemetry, over the measured rounds only: 3 clients x 2 rounds, 2 closes
         assert entry["update_processing"]["count"] == 6 and entry["update_processing"]["mean_ms"] > 0
         assert entry["round_close"]["count"] == 2 and entry["round_close"]["mean_ms"] > 0
     assert report["machine"]["cpu_count"] >= 1 and report["command"]
-    assert "overhead_a" in result.stdout
+    assert "overhead_c" in result.stdout and "overhead_a" in result.stdout
 
 
 @pytest.mark.timeout(120)
