@@ -319,10 +319,22 @@ class FederationService:
         return task
 
     def _check_still_open(self, task: TaskRecord, already_done: Callable[[str], bool]) -> None:
-        """Refuse duplicates and late arrivals; call with the lock held."""
-        if already_done(task.task_id) or (self._open is not None and task.task_id in self._open.journaling):
+        """Refuse duplicates and late arrivals; call with the lock held.
+
+        A task of the open phase is answered from memory: whatever the store has accepted for it
+        is in ``done`` or still in ``journaling``. Asking the store instead would hold the lock
+        across its group commit's fsync and stall every other request. Only tasks of closed
+        phases (late or repeated uploads) go to the store.
+        """
+        open_task = self._is_open_task(task)
+        if open_task:
+            assert self._open is not None
+            duplicate = task.task_id in self._open.done or task.task_id in self._open.journaling
+        else:
+            duplicate = already_done(task.task_id)
+        if duplicate:
             raise _reject(ErrorKind.ALREADY_EXISTS, "duplicate", f"task {task.task_id} already has an accepted result")
-        if not self._is_open_task(task):
+        if not open_task:
             self._telemetry.updates_late.inc()
             record = self._open.record if self._open is not None else None
             if record is not None and (record.round, record.attempt) == (task.round, task.attempt):
