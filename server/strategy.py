@@ -43,7 +43,7 @@ class DeltaAccumulator:
         if delta.keys() != self._weighted_sum.keys():
             raise ValueError("delta tensors do not match the model's tensors")
         for name, total in self._weighted_sum.items():
-            total.add_(delta[name].to(torch.float64), alpha=float(num_examples))
+            total.add_(delta[name], alpha=float(num_examples))  # promoted to float64 in place, no temporary
         self.total_examples += num_examples
         self.num_updates += 1
 

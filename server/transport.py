@@ -156,18 +156,19 @@ def assemble_upload(
         _check_parsed(chunk)
         if chunk.WhichOneof("payload") != "data":
             raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "repeated_header", "only the first upload chunk may be a header")
-        if len(chunk.data) > max_chunk_bytes:
+        data = chunk.data  # each read of a bytes field copies it
+        if len(data) > max_chunk_bytes:
             raise RequestRejected(
                 ErrorKind.RESOURCE_EXHAUSTED,
                 "oversized_chunk",
-                f"upload chunk of {len(chunk.data)} bytes exceeds the {max_chunk_bytes}-byte limit",
+                f"upload chunk of {len(data)} bytes exceeds the {max_chunk_bytes}-byte limit",
             )
-        received += len(chunk.data)
+        received += len(data)
         if received > header.total_bytes:
             raise RequestRejected(
                 ErrorKind.INVALID_ARGUMENT, "size_mismatch", f"upload exceeds its announced {header.total_bytes} bytes"
             )
-        parts.append(chunk.data)
+        parts.append(data)
     if received != header.total_bytes:
         raise RequestRejected(
             ErrorKind.INVALID_ARGUMENT, "size_mismatch", f"upload ended at {received} of {header.total_bytes} announced bytes"
