@@ -144,6 +144,17 @@ def label_windows(windows: list[SceneWindow], labels_by_id: Mapping[int, str]) -
     ]
 
 
+def labelled_time_splits(
+    rows: np.ndarray, scene: str, labels_by_id: Mapping[int, str], source: str
+) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    """Train and test windows of one labelled scene, cut by time (``split_by_time``); each must exist."""
+    train, test = split_by_time(rows, scene)
+    return (
+        require_windows(label_windows(train, labels_by_id), "train", source),
+        require_windows(label_windows(test, labels_by_id), "test", source),
+    )
+
+
 def sdd_scene_name(scene: str, video: str) -> str:
     """The windows' scene name: unique across SDD and usable as a file stem."""
     return f"sdd-{scene}-{video}"
@@ -185,11 +196,8 @@ class SddProvider:
     @cached_property
     def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
         tracks = read_sdd_video(self._root, self._scene, self._video, self._classes)
-        train, test = split_by_time(tracks.rows, sdd_scene_name(self._scene, self._video))
-        source = f"SDD {self._scene}/{self._video}"
-        return (
-            require_windows(label_windows(train, tracks.labels_by_id), "train", source),
-            require_windows(label_windows(test, tracks.labels_by_id), "test", source),
+        return labelled_time_splits(
+            tracks.rows, sdd_scene_name(self._scene, self._video), tracks.labels_by_id, f"SDD {self._scene}/{self._video}"
         )
 
     def train_windows(self) -> list[SceneWindow]:

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fedvru.common.datasets import AnnotationShard, SceneRows, Split, require_windows, split_by_time, windows_of_splits
+from fedvru.common.datasets import AnnotationShard, SceneRows, Split, windows_of_splits
 from fedvru.common.ethucy import (
     TrajectoryFileError,
     infer_frame_step,
@@ -49,7 +49,7 @@ from fedvru.common.ethucy import (
     write_ethucy_file,
 )
 from fedvru.common.files import atomic_write
-from fedvru.common.sdd import label_windows
+from fedvru.common.sdd import label_windows, labelled_time_splits
 from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 from fedvru.perception.detection import (
     COCO_PERSON,
@@ -747,11 +747,9 @@ class PerceptionProvider:
     @cached_property
     def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
         result = self.result
-        train, test = split_by_time(result.trajectory_rows, result.scene)
-        source = f"perception of {result.scene} ({result.num_frames} frames)"
-        return (
-            require_windows(label_windows(train, result.trajectory_labels), "train", source),
-            require_windows(label_windows(test, result.trajectory_labels), "test", source),
+        return labelled_time_splits(
+            result.trajectory_rows, result.scene, result.trajectory_labels,
+            f"perception of {result.scene} ({result.num_frames} frames)",
         )
 
     def train_windows(self) -> list[SceneWindow]:

@@ -75,14 +75,15 @@ def boxes_to_measurements(boxes: np.ndarray) -> np.ndarray:
 
 def states_to_boxes(states: np.ndarray) -> np.ndarray:
     """(N, >=4) states [u, v, s, r, ...] → (N, 4) [x1, y1, x2, y2]; NaN rows where s·r <= 0."""
-    if (states[:, 2] * states[:, 3] > 0.0).all():
-        return _corners(states)
+    area_times_aspect = states[:, 2] * states[:, 3]
+    if (area_times_aspect > 0.0).all():
+        return _corners(states, area_times_aspect)
     with np.errstate(invalid="ignore", divide="ignore"):  # a diverged filter, which the tracker drops
-        return _corners(states)
+        return _corners(states, area_times_aspect)
 
 
-def _corners(states: np.ndarray) -> np.ndarray:
-    width = np.sqrt(states[:, 2] * states[:, 3])
+def _corners(states: np.ndarray, area_times_aspect: np.ndarray) -> np.ndarray:
+    width = np.sqrt(area_times_aspect)
     height = states[:, 2] / width
     boxes = np.empty((len(states), 4))
     boxes[:, 0] = states[:, 0] - width / 2.0

@@ -98,6 +98,9 @@ class BenchmarkResults:
     def record(self, table: dict[str, dict[str, dict[str, float]]], method: str, scene: str, ade: float, fde: float) -> None:
         table.setdefault(method, {})[scene] = {"ade": ade, "fde": fde}
 
+    def record_selected(self, method: str, scene: str, kept: list[int]) -> None:
+        self.selected.setdefault(method, {})[scene] = kept
+
     def merge(self, other: BenchmarkResults) -> None:
         """Fold another fold's results in (folds are disjoint, so nothing is overwritten)."""
         for mine, theirs in ((self.deterministic, other.deterministic), (self.best_of_k, other.best_of_k),
@@ -189,16 +192,15 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
     models: dict[str, TrajectoryModel] = {}
     for method in plan.methods:
         started = time.perf_counter()
-        selected = results.selected.setdefault(method, {})
         if method == "cv":
             models[method] = build_model("cv")
         elif method in CENTRAL_MODELS:
             models[method], epoch = _train_central(plan, CENTRAL_MODELS[method], fold.pooled_train, fold.pooled_val, plan.seed)
-            selected[scene] = [epoch]
+            results.record_selected(method, scene, [epoch])
         elif method == "slstm-local":
             trained = [_train_central(plan, "slstm", w, fold.val_of(name), plan.seed) for name, w in fold.train_by_scene.items()]
             local = [evaluate(model, fold.test) for model, _ in trained]
-            selected[scene] = [epoch for _, epoch in trained]
+            results.record_selected(method, scene, [epoch for _, epoch in trained])
             results.record(results.deterministic, method, scene, sum(r.ade_m for r in local) / len(local),
                            sum(r.fde_m for r in local) / len(local))
             log.info("fold %s %s: %.1f s", scene, method, time.perf_counter() - started)
@@ -208,7 +210,7 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
             mu = plan.proximal_mu if strategy_name == "fedprox" else 0.0
             models[method], history, kept_round = _federated(plan, fold, strategy_name, mu)
             results.curves.setdefault(method, {})[scene] = history
-            selected[scene] = [kept_round]
+            results.record_selected(method, scene, [kept_round])
         else:
             raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
         result = evaluate(models[method], fold.test)
@@ -223,9 +225,8 @@ def run_fold(plan: BenchmarkPlan, scene: str, results: BenchmarkResults) -> dict
         result = evaluate(model, fold.test)
         results.record(results.deterministic, _mu_label(mu), scene, result.ade_m, result.fde_m)
         results.curves.setdefault(_mu_label(mu), {})[scene] = history
-        results.selected.setdefault(_mu_label(mu), {})[scene] = [kept_round]
+        results.record_selected(_mu_label(mu), scene, [kept_round])
         log.info("fold %s %s: ADE %.3f FDE %.3f", scene, _mu_label(mu), result.ade_m, result.fde_m)
-    results.selected.pop("cv", None)
     return models
 
 
