@@ -156,6 +156,10 @@ class FederationService:
         self._telemetry = telemetry
         self._clock = clock
         self._cond = threading.Condition(threading.RLock())
+        # Parsing, decoding and accumulating an update are CPU-bound and hold the GIL between
+        # torch calls: several at once only thrash (and multiply the decoded deltas held), so
+        # they take turns. Journaling, which waits on the disk, stays concurrent.
+        self._compute_lock = threading.Lock()
         self._clients: dict[str, ClientRecord] = store.clients()
         self._last_seen: dict[str, float] = {}
         self._told_finished: set[str] = set()
@@ -304,8 +308,15 @@ class FederationService:
     def _is_open_task(self, task: TaskRecord) -> bool:
         return self._open is not None and task.task_id in self._open.tasks
 
+    def _find_task(self, task_id: str) -> TaskRecord | None:
+        """The open phase's tasks from memory (the store's lock may be held by a group commit's
+        fsync); only tasks of closed phases are looked up in the store."""
+        with self._cond:
+            task = self._open.tasks.get(task_id) if self._open is not None else None
+        return task if task is not None else self._store.task(task_id)
+
     def _check_task(self, client_id: str, task_id: str, kind: str, round_number: int) -> TaskRecord:
-        task = self._store.task(task_id)
+        task = self._find_task(task_id)
         if task is None:
             raise _reject(ErrorKind.NOT_FOUND, "unknown_task", f"unknown task id {task_id[:80]!r}")
         if task.client_id != client_id:
@@ -350,25 +361,28 @@ class FederationService:
         task: TaskRecord | None = None
         try:
             client = self._require_client(client_id)
-            try:
-                update = tensor_pb2.ModelUpdate.FromString(payload)
-            except DecodeError:
-                raise _reject(ErrorKind.INVALID_ARGUMENT, "malformed_message", "update bytes are not a ModelUpdate message") from None
-            if update.task_id != task_id:
-                raise _reject(ErrorKind.INVALID_ARGUMENT, "task_mismatch", f"update names task {update.task_id[:80]!r}, header {task_id!r}")
-            task = self._check_task(client_id, task_id, KIND_FIT, update.round)
-            if update.base_model_version != task.model_version:
-                raise _reject(
-                    ErrorKind.FAILED_PRECONDITION,
-                    "stale_base",
-                    f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
-                )
-            _check_example_count(update.num_examples, client.num_train_examples)
-            started = time.perf_counter()
-            with self._cond:
-                self._check_still_open(task, self._store.is_accepted)
-                base_state = self._global_state
-            delta = self._decode_delta(update, base_state)
+            with self._compute_lock:
+                try:
+                    update = tensor_pb2.ModelUpdate.FromString(payload)
+                except DecodeError:
+                    raise _reject(ErrorKind.INVALID_ARGUMENT, "malformed_message", "update bytes are not a ModelUpdate message") from None
+                if update.task_id != task_id:
+                    raise _reject(
+                        ErrorKind.INVALID_ARGUMENT, "task_mismatch", f"update names task {update.task_id[:80]!r}, header {task_id!r}"
+                    )
+                task = self._check_task(client_id, task_id, KIND_FIT, update.round)
+                if update.base_model_version != task.model_version:
+                    raise _reject(
+                        ErrorKind.FAILED_PRECONDITION,
+                        "stale_base",
+                        f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
+                    )
+                _check_example_count(update.num_examples, client.num_train_examples)
+                started = time.perf_counter()
+                with self._cond:
+                    self._check_still_open(task, self._store.is_accepted)
+                    base_state = self._global_state
+                delta = self._decode_delta(update, base_state)
             train_loss = update.metrics.get("train_loss")
             if train_loss is not None and not math.isfinite(train_loss):
                 raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", "metric train_loss is NaN or Inf")
@@ -376,10 +390,12 @@ class FederationService:
             with self._cond:
                 self._check_still_open(task, self._store.is_accepted)
                 phase = self._open
-                assert phase is not None
+                assert phase is not None and phase.accumulator is not None
                 phase.journaling.add(task.task_id)  # the round now waits for this update before closing
             try:
                 self._store.journal_update(task, accepted, payload)
+                with self._compute_lock:
+                    phase.accumulator.add(delta, accepted.num_examples)
             except BaseException:
                 with self._cond:
                     phase.journaling.discard(task.task_id)
@@ -387,7 +403,7 @@ class FederationService:
                 raise
             with self._cond:  # one critical section: the round cannot close between these two
                 phase.journaling.discard(task.task_id)
-                self._accumulate(phase, accepted, delta)
+                self._record_accepted(phase, accepted)
                 self._telemetry.updates_accepted.inc()
                 self._telemetry.bytes_up.inc(len(payload))
                 self._telemetry.update_seconds.observe(time.perf_counter() - started)
@@ -409,9 +425,8 @@ class FederationService:
         return {name: tensors[name].to(base.dtype) for name, base in base_state.items()}
 
     @staticmethod
-    def _accumulate(phase: _OpenPhase, accepted: AcceptedUpdate, delta: Mapping[str, torch.Tensor]) -> None:
-        assert phase.accumulator is not None
-        phase.accumulator.add(delta, accepted.num_examples)
+    def _record_accepted(phase: _OpenPhase, accepted: AcceptedUpdate) -> None:
+        """Count an update whose delta is in the phase's accumulator."""
         phase.done.add(accepted.task_id)
         phase.bump("bytes_up", accepted.bytes_up)
         if accepted.train_loss is not None:
@@ -544,10 +559,9 @@ class FederationService:
             self._telemetry.stragglers.inc(unfinished)
         self._telemetry.round_duration.observe(now - record.started_unix)
         self._telemetry.clients_selected.set(0)
-        discard = threading.Thread(target=self._store.discard_update_files, args=(record,), name="fedvru-discard")
         if accepted < self.config.min_fit_results:
             self._store.close_round(record, PHASE_FAILED)
-            discard.start()
+            self._store.release_update_slots(record)
             self._telemetry.rounds_failed.inc()
             self._open = None
             log.warning(
@@ -561,7 +575,7 @@ class FederationService:
         snapshot, payload = self._store.commit_round(
             record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
         )
-        discard.start()  # off the critical path; a crash before it is swept at start-up
+        self._store.release_update_slots(record)
         self._install_model(snapshot, payload)
         version = snapshot.version
         self._telemetry.rounds_completed.inc()
@@ -636,10 +650,12 @@ class FederationService:
         record.deadline_unix = max(record.deadline_unix, self._clock() + RESUME_GRACE_S)
         if record.phase == PHASE_FIT:
             tasks = self._store.tasks(record.round, record.attempt, KIND_FIT)
-            phase = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=DeltaAccumulator(self._global_state))
+            accumulator = DeltaAccumulator(self._global_state)
+            phase = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=accumulator)
             for accepted in self._store.accepted_updates(record.round, record.attempt):
                 update = tensor_pb2.ModelUpdate.FromString(self._store.update_payload(accepted.task_id))
-                self._accumulate(phase, accepted, self._decode_delta(update, self._global_state))
+                accumulator.add(self._decode_delta(update, self._global_state), accepted.num_examples)
+                self._record_accepted(phase, accepted)
             self._open = phase
             log.info("resumed round %d with %d journaled update(s)", record.round, len(phase.done))
             return

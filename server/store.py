@@ -3,11 +3,11 @@
 The server process keeps nothing that matters only in memory: model versions (with hashes),
 the round counter, strategy state and the journal of accepted updates are all here, so a
 ``kill -9`` at any moment loses nothing that was acknowledged. An accepted update is journaled
-as the bytes the client sent (compressed encodings stay compressed), in a file of its own
-written outside any lock, then recorded by a row; concurrent rows share one transaction and
-one fsync (group commit). A file is always written and renamed into place before the row that
-refers to it is committed; a file without a row is an orphan that is never read, and the files
-of closed rounds are deleted off the critical path (and swept at start-up).
+as the bytes the client sent (compressed encodings stay compressed), in a reusable slot file
+(:mod:`fedvru.server.slots`) written outside any lock, then recorded by a row naming the slot
+and the length; concurrent rows share one transaction and one fsync (group commit). A slot's
+data is durable before the row that refers to it is committed, and a slot is reused only once
+the round of its row is closed.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import torch
 from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.files import atomic_write
 from fedvru.proto import tensor_pb2
+from fedvru.server.slots import SlotFiles
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -45,11 +46,13 @@ CREATE TABLE IF NOT EXISTS tasks (
 CREATE TABLE IF NOT EXISTS updates (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     attempt INTEGER NOT NULL, num_examples INTEGER NOT NULL, train_loss REAL, bytes_up INTEGER NOT NULL,
-    accepted_unix REAL NOT NULL);
+    accepted_unix REAL NOT NULL, journal_slot INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS evaluations (
     task_id TEXT PRIMARY KEY REFERENCES tasks(task_id), client_id TEXT NOT NULL, round INTEGER NOT NULL,
     num_examples INTEGER NOT NULL, ade_m REAL NOT NULL, fde_m REAL NOT NULL, loss REAL NOT NULL);
 """
+# PRAGMA user_version of the schema above; folders of older versions are refused, not guessed at.
+SCHEMA_VERSION = 2
 
 PHASE_FIT = "fit"
 PHASE_EVALUATE = "evaluate"
@@ -102,6 +105,7 @@ class EvaluationRecord:
 class _JournalWrite:
     task: TaskRecord
     update: AcceptedUpdate
+    slot: int
     done: bool = False
     error: BaseException | None = None
 
@@ -145,8 +149,24 @@ class StateStore:
         self._db = sqlite3.connect(self.state_dir / "federation.sqlite3", check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
+        self._create_schema()
+        busy = self._query(
+            "SELECT u.journal_slot FROM updates u JOIN rounds r ON u.round=r.round AND u.attempt=r.attempt "
+            "WHERE r.phase=?",
+            (PHASE_FIT,),
+        )
+        self._slots = SlotFiles(self._updates_dir, in_use=(slot for (slot,) in busy))
+
+    def _create_schema(self) -> None:
+        version = self._db.execute("PRAGMA user_version").fetchone()[0]
+        has_tables = self._db.execute("SELECT COUNT(*) FROM sqlite_master WHERE type='table'").fetchone()[0] > 0
+        if version > SCHEMA_VERSION or (has_tables and version < SCHEMA_VERSION):
+            raise RuntimeError(
+                f"state folder {self.state_dir} has schema version {version}; this fedvru reads version "
+                f"{SCHEMA_VERSION} only: finish that run with the fedvru that started it, or use another state_dir"
+            )
         self._db.executescript(SCHEMA)
-        self._sweep_update_files()
+        self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:
         with self._lock:
@@ -315,12 +335,17 @@ class StateStore:
     def journal_update(self, task: TaskRecord, update: AcceptedUpdate, payload: bytes) -> None:
         """Make an accepted update durable: once this returns it survives any crash.
 
-        The payload file is written by the caller's thread; rows of callers arriving while a
-        commit is under way queue up, and the next writer commits the whole queue in one
+        The payload goes into a free slot from the caller's thread; rows of callers arriving
+        while a commit is under way queue up, and the next writer commits the whole queue in one
         transaction, so ten simultaneous uploads share one database fsync.
         """
-        atomic_write(self._update_path(task.task_id), payload)
-        entry = _JournalWrite(task, update)
+        slot = self._slots.take()
+        try:
+            self._slots.write(slot, payload)
+        except BaseException:
+            self._slots.release([slot])
+            raise
+        entry = _JournalWrite(task, update, slot)
         with self._journal_cond:
             self._journal_pending.append(entry)
             while not entry.done:
@@ -337,17 +362,18 @@ class StateStore:
                     self._journal_flushing = False
                     self._journal_cond.notify_all()
         if entry.error is not None:
+            self._slots.release([slot])
             raise entry.error
 
     def _write_journal_batch(self, batch: list[_JournalWrite]) -> None:
         rows = [
             (e.task.task_id, e.task.client_id, e.task.round, e.task.attempt, e.update.num_examples,
-             e.update.train_loss, e.update.bytes_up, time.time())
+             e.update.train_loss, e.update.bytes_up, time.time(), e.slot)
             for e in batch
         ]
         try:
             with self._transaction() as db:
-                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
         except sqlite3.Error as error:
             for entry in batch:
                 entry.error = error
@@ -365,31 +391,15 @@ class StateStore:
     def is_accepted(self, task_id: str) -> bool:
         return bool(self._query("SELECT 1 FROM updates WHERE task_id=?", (task_id,)))
 
-    def _update_path(self, task_id: str) -> Path:
-        return self._updates_dir / f"{task_id}.pb"
-
     def update_payload(self, task_id: str) -> bytes:
-        return self._update_path(task_id).read_bytes()
+        """The journaled bytes of an update of an open round."""
+        slot, num_bytes = self._query("SELECT journal_slot, bytes_up FROM updates WHERE task_id=?", (task_id,))[0]
+        return self._slots.read(slot, num_bytes)
 
-    def discard_update_files(self, record: RoundRecord) -> None:
-        """Delete a closed round's journal files (they are no longer needed once it is closed)."""
-        for update in self.accepted_updates(record.round, record.attempt):
-            self._update_path(update.task_id).unlink(missing_ok=True)
-
-    def _sweep_update_files(self) -> None:
-        """Remove journal files of rounds that are closed, or of updates never recorded."""
-        placeholders = ",".join("?" for _ in OPEN_PHASES)
-        keep = {
-            f"{task_id}.pb"
-            for (task_id,) in self._query(
-                "SELECT u.task_id FROM updates u JOIN rounds r ON u.round=r.round AND u.attempt=r.attempt "
-                f"WHERE r.phase IN ({placeholders})",
-                OPEN_PHASES,
-            )
-        }
-        for path in [*self._updates_dir.glob("*.pb"), *self._updates_dir.glob(".*.tmp-*")]:
-            if path.name not in keep:
-                path.unlink(missing_ok=True)
+    def release_update_slots(self, record: RoundRecord) -> None:
+        """Let a closed round's journal slots be reused: the close is committed, nothing reads them."""
+        rows = self._query("SELECT journal_slot FROM updates WHERE round=? AND attempt=?", (record.round, record.attempt))
+        self._slots.release(slot for (slot,) in rows)
 
     def record_evaluation(self, task: TaskRecord, result: EvaluationRecord) -> None:
         with self._transaction() as db:
