@@ -1,12 +1,12 @@
-"""Reusable journal files: the update journal's payloads without a file-system churn per update.
+"""Files overwritten in place: durable payloads without file-system churn on the critical path.
 
-Creating, renaming and later deleting one multi-megabyte file per accepted update costs the
-file system block allocation, directory updates and page-cache turnover on every upload, on the
-server's critical path. A slot is instead a file that is overwritten in place and synced with
-``fdatasync``: its blocks and cached pages are reused round after round, so making a payload
-durable is a copy and a data flush. A slot holds no framing of its own; the journal row that
-names it records the payload's length, and that row is committed only after the slot's data
-is durable, so a crash mid-write leaves a slot no committed row trusts.
+Creating, renaming and later deleting one multi-megabyte file per accepted update (or per model
+version) costs the file system block allocation, directory updates and page-cache turnover on
+every upload and every round close. A reused file is instead overwritten in place and synced
+with ``fdatasync``: its blocks and cached pages serve round after round, so making a payload
+durable is a copy and a data flush. Such a file holds no framing of its own: the database row
+that names it records the payload's length, and that row is committed only after the data is
+durable, so a crash mid-write leaves bytes that no committed row trusts.
 """
 
 from __future__ import annotations
@@ -20,6 +20,39 @@ from pathlib import Path
 _SLOT_NAME = re.compile(r"slot-(\d{6})\.bin")
 # macOS has no fdatasync; fsync is the stronger superset.
 _sync_data = getattr(os, "fdatasync", os.fsync)
+
+
+def overwrite(path: Path, data: bytes) -> None:
+    """Put ``data`` at the start of ``path`` (created if missing) and wait until it is on disk.
+
+    Bytes beyond ``len(data)`` left from an earlier, longer payload stay: readers take the
+    recorded length. A new file also needs its directory entry made durable.
+    """
+    created = not path.exists()
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        view = memoryview(data)
+        while view:
+            written = os.pwrite(descriptor, view, len(data) - len(view))
+            view = view[written:]
+        _sync_data(descriptor)
+    finally:
+        os.close(descriptor)
+    if created:
+        directory = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
+
+
+def read_prefix(path: Path, num_bytes: int) -> bytes:
+    """The first ``num_bytes`` of a file written by :func:`overwrite`; an error naming it if it holds fewer."""
+    with path.open("rb") as handle:
+        data = handle.read(num_bytes)
+    if len(data) != num_bytes:
+        raise OSError(f"{path} holds {len(data)} bytes, its database row records {num_bytes}")
+    return data
 
 
 class SlotFiles:
@@ -52,33 +85,7 @@ class SlotFiles:
             self._free = sorted({*self._free, *slots}, reverse=True)
 
     def write(self, slot: int, data: bytes) -> None:
-        """Put ``data`` at the start of the slot and wait until it is on disk.
-
-        Bytes beyond ``len(data)`` left from an earlier, longer payload stay: readers take the
-        recorded length. A new slot file also needs its directory entry made durable.
-        """
-        path = self.path(slot)
-        created = not path.exists()
-        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
-        try:
-            view = memoryview(data)
-            while view:
-                written = os.pwrite(descriptor, view, len(data) - len(view))
-                view = view[written:]
-            _sync_data(descriptor)
-        finally:
-            os.close(descriptor)
-        if created:
-            directory = os.open(self.folder, os.O_RDONLY)
-            try:
-                os.fsync(directory)
-            finally:
-                os.close(directory)
+        overwrite(self.path(slot), data)
 
     def read(self, slot: int, num_bytes: int) -> bytes:
-        """The first ``num_bytes`` of a slot; an error naming the slot if it holds fewer."""
-        with self.path(slot).open("rb") as handle:
-            data = handle.read(num_bytes)
-        if len(data) != num_bytes:
-            raise OSError(f"journal slot {self.path(slot)} holds {len(data)} bytes, its journal row records {num_bytes}")
-        return data
+        return read_prefix(self.path(slot), num_bytes)

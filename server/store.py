@@ -24,14 +24,14 @@ from pathlib import Path
 import torch
 
 from fedvru.common.codec import decode_state, encode_state, state_sha256
-from fedvru.common.files import atomic_write
 from fedvru.proto import tensor_pb2
-from fedvru.server.slots import SlotFiles
+from fedvru.server.slots import SlotFiles, overwrite, read_prefix
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS models (
-    version INTEGER PRIMARY KEY, sha256 TEXT NOT NULL, round INTEGER NOT NULL, created_unix REAL NOT NULL);
+    version INTEGER PRIMARY KEY, sha256 TEXT NOT NULL, round INTEGER NOT NULL, created_unix REAL NOT NULL,
+    model_bytes INTEGER NOT NULL, strategy_bytes INTEGER);
 CREATE TABLE IF NOT EXISTS clients (
     client_id TEXT PRIMARY KEY, num_train_examples INTEGER NOT NULL, num_test_examples INTEGER NOT NULL,
     domain TEXT NOT NULL, encodings TEXT NOT NULL, registered_unix REAL NOT NULL, left INTEGER NOT NULL DEFAULT 0);
@@ -60,6 +60,8 @@ PHASE_DONE = "done"
 PHASE_FAILED = "failed"
 OPEN_PHASES = (PHASE_FIT, PHASE_EVALUATE)
 
+# Model versions live in a ring of this many files, each overwritten in place (see
+# fedvru.server.slots): the latest version is all a restart needs, the others are history.
 KEEP_MODEL_FILES = 5
 
 
@@ -190,20 +192,22 @@ class StateStore:
     # -- models -------------------------------------------------------------------------
 
     def _model_path(self, version: int) -> Path:
-        return self._models_dir / f"model-{version:06d}.pb"
+        return self._models_dir / f"model-{version % KEEP_MODEL_FILES}.bin"
 
     def _strategy_path(self, version: int) -> Path:
-        return self._models_dir / f"strategy-{version:06d}.pb"
-
-    def _write_tensors(self, path: Path, state: Mapping[str, torch.Tensor], **fields: object) -> bytes:
-        payload = tensor_pb2.ModelState(tensors=encode_state(state, tensor_pb2.ENCODING_RAW), **fields).SerializeToString()
-        atomic_write(path, payload)
-        return payload
+        return self._models_dir / f"strategy-{version % KEEP_MODEL_FILES}.bin"
 
     @staticmethod
-    def _read_tensors(path: Path) -> tuple[tensor_pb2.ModelState, dict[str, torch.Tensor]]:
-        message = tensor_pb2.ModelState.FromString(path.read_bytes())
-        return message, decode_state(message.tensors)
+    def _write_tensors(path: Path, state: Mapping[str, torch.Tensor], **fields: object) -> bytes:
+        payload = tensor_pb2.ModelState(tensors=encode_state(state, tensor_pb2.ENCODING_RAW), **fields).SerializeToString()
+        overwrite(path, payload)
+        return payload
+
+    def _model_row(self, version: int) -> tuple[str, int, int, int | None]:
+        rows = self._query("SELECT sha256, round, model_bytes, strategy_bytes FROM models WHERE version=?", (version,))
+        if not rows:
+            raise RuntimeError(f"state folder {self.state_dir} has no model version {version}")
+        return rows[0]
 
     def initialize(self, model_name: str, model_hparams_json: str, state: Mapping[str, torch.Tensor]) -> None:
         """Record the run's model and version 0, unless the state folder already has a run."""
@@ -216,28 +220,36 @@ class StateStore:
                 )
             return
         digest = state_sha256(state)
-        self._write_tensors(
+        payload = self._write_tensors(
             self._model_path(0), state, version=0, sha256=digest, model_name=model_name, model_hparams_json=model_hparams_json
         )
         with self._transaction() as db:
             db.executemany(
                 "INSERT INTO meta VALUES (?, ?)", [("model_name", model_name), ("model_hparams_json", model_hparams_json)]
             )
-            db.execute("INSERT INTO models VALUES (0, ?, 0, ?)", (digest, time.time()))
+            db.execute("INSERT INTO models VALUES (0, ?, 0, ?, ?, NULL)", (digest, time.time(), len(payload)))
 
     def latest_model(self) -> ModelSnapshot:
-        version, digest, round_number = self._query("SELECT version, sha256, round FROM models ORDER BY version DESC LIMIT 1")[0]
-        message, state = self._read_tensors(self._model_path(version))
+        version = int(self._query("SELECT MAX(version) FROM models")[0][0])
+        digest, round_number, _, _ = self._model_row(version)
+        message = tensor_pb2.ModelState.FromString(self.model_file_bytes(version))
+        state = decode_state(message.tensors)
         if state_sha256(state) != digest:
             raise RuntimeError(f"model file of version {version} does not match its recorded hash {digest}")
         return ModelSnapshot(version, digest, round_number, state, message.model_name, message.model_hparams_json)
 
     def strategy_state(self, version: int) -> dict[str, torch.Tensor]:
-        path = self._strategy_path(version)
-        return self._read_tensors(path)[1] if path.exists() else {}
+        num_bytes = self._model_row(version)[3]
+        if num_bytes is None:
+            return {}
+        return decode_state(tensor_pb2.ModelState.FromString(read_prefix(self._strategy_path(version), num_bytes)).tensors)
 
     def model_file_bytes(self, version: int) -> bytes:
-        return self._model_path(version).read_bytes()
+        """The serialized ModelState of one of the last KEEP_MODEL_FILES versions, as stored."""
+        latest = int(self._query("SELECT MAX(version) FROM models")[0][0])
+        if version <= latest - KEEP_MODEL_FILES:
+            raise RuntimeError(f"model version {version} was overwritten; the last {KEEP_MODEL_FILES} versions are kept")
+        return read_prefix(self._model_path(version), self._model_row(version)[2])
 
     # -- clients ------------------------------------------------------------------------
 
@@ -441,12 +453,13 @@ class StateStore:
             model_name=meta["model_name"],
             model_hparams_json=meta["model_hparams_json"],
         )
-        if strategy_state:
-            self._write_tensors(self._strategy_path(version), strategy_state)
+        strategy_bytes = len(self._write_tensors(self._strategy_path(version), strategy_state)) if strategy_state else None
         with self._transaction() as db:
-            db.execute("INSERT OR REPLACE INTO models VALUES (?, ?, ?, ?)", (version, digest, record.round, time.time()))
+            db.execute(
+                "INSERT OR REPLACE INTO models VALUES (?, ?, ?, ?, ?, ?)",
+                (version, digest, record.round, time.time(), len(payload), strategy_bytes),
+            )
             self._close_row(db, record, next_phase)
-        self._prune_model_files(version)
         snapshot = ModelSnapshot(
             version, digest, record.round, dict(new_state), meta["model_name"], meta["model_hparams_json"]
         )
@@ -474,12 +487,6 @@ class StateStore:
             db.execute(
                 "UPDATE rounds SET stats=? WHERE round=? AND attempt=?", (json.dumps(stats), round_number, attempt)
             )
-
-    def _prune_model_files(self, newest_version: int) -> None:
-        for path in self._models_dir.glob("*.pb"):
-            version = int(path.stem.split("-")[1])
-            if version <= newest_version - KEEP_MODEL_FILES:
-                path.unlink(missing_ok=True)
 
     def rounds(self) -> list[RoundRecord]:
         return [self._round_from_row(row) for row in self._query("SELECT * FROM rounds ORDER BY round, attempt")]

@@ -83,14 +83,14 @@ class FedAvg:
 
     def aggregate(self, global_state: Mapping[str, torch.Tensor], accumulator: DeltaAccumulator) -> State:
         """The next global model from the current one and the round's accumulated deltas."""
-        mean_delta = accumulator.weighted_mean()
+        step = accumulator.weighted_mean()  # fresh float64 tensors, updated in place below
         if self.server_momentum > 0.0:
-            for name, delta in mean_delta.items():
+            for name, mean in step.items():
                 previous = self._momentum.get(name)
-                self._momentum[name] = delta if previous is None else self.server_momentum * previous + delta
-            mean_delta = self._momentum
+                self._momentum[name] = mean if previous is None else previous.mul_(self.server_momentum).add_(mean)
+            step = {name: momentum.clone() for name, momentum in self._momentum.items()}
         return {
-            name: torch.add(tensor, mean_delta[name], alpha=self.server_learning_rate).to(tensor.dtype)
+            name: step[name].mul_(self.server_learning_rate).add_(tensor).to(tensor.dtype)
             for name, tensor in global_state.items()
         }
 

@@ -11,6 +11,7 @@ import torch
 
 from fedvru.server.slots import SlotFiles
 from fedvru.server.store import (
+    KEEP_MODEL_FILES,
     PHASE_DONE,
     PHASE_FIT,
     AcceptedUpdate,
@@ -29,7 +30,7 @@ def test_slots_are_reused_after_release_and_keep_the_recorded_length(tmp_path: P
     assert slots.take() == first  # reused, not a new file
     slots.write(first, b"short")
     assert slots.read(first, 5) == b"short"
-    with pytest.raises(OSError, match=r"slot-000000\.bin holds 20 bytes, its journal row records 21"):
+    with pytest.raises(OSError, match=r"slot-000000\.bin holds 20 bytes, its database row records 21"):
         slots.read(first, 21)
 
 
@@ -86,3 +87,26 @@ def test_a_state_folder_of_another_schema_version_is_refused(tmp_path: Path) -> 
         db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
     with pytest.raises(RuntimeError, match="has schema version 0; this fedvru reads version 2"):
         StateStore(tmp_path)
+
+
+def test_model_versions_live_in_a_ring_of_files_and_the_latest_survives_a_restart(tmp_path: Path) -> None:
+    store = StateStore(tmp_path)
+    store.initialize("lstm-ed", "{}", {"w": torch.zeros(3)})
+    for round_number in range(1, KEEP_MODEL_FILES + 3):
+        record, _ = _open_fit_round(store, round_number, 1)
+        state = {"w": torch.full((3,), float(round_number)), "b": torch.arange(20 - round_number, dtype=torch.float32)}
+        momentum = {"w": torch.full((3,), -float(round_number), dtype=torch.float64)}
+        snapshot, payload = store.commit_round(record, state, momentum, PHASE_DONE)
+        assert store.model_file_bytes(snapshot.version) == payload
+    store.close()
+
+    assert len(list((tmp_path / "models").glob("model-*.bin"))) == KEEP_MODEL_FILES
+    restarted = StateStore(tmp_path)
+    latest = restarted.latest_model()
+    assert latest.version == KEEP_MODEL_FILES + 2
+    # its file held a longer payload before, which the recorded length cuts off
+    assert torch.equal(latest.state["b"], torch.arange(20 - latest.version, dtype=torch.float32))
+    assert torch.equal(restarted.strategy_state(latest.version)["w"], torch.full((3,), -float(latest.version), dtype=torch.float64))
+    assert restarted.strategy_state(0) == {}
+    with pytest.raises(RuntimeError, match="model version 2 was overwritten"):
+        restarted.model_file_bytes(2)
