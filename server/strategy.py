@@ -32,10 +32,10 @@ class ClientFitSettings:
 class DeltaAccumulator:
     """Running sums Σ nᵢ·Δᵢ and Σ nᵢ, so memory stays O(model) whatever the number of clients.
 
-    The sums have the model's precision, at least float32: adding a float32 delta into a float64
-    sum costs four times a float32 add and was the largest part of the server's per-update work,
-    while the rounding it avoids, about n·2⁻²⁴ relative after n updates, is far below the noise
-    between clients' deltas. The mean is formed in float64.
+    Sums and mean have the model's precision, at least float32: adding a float32 delta into a
+    float64 sum costs four times a float32 add and was the largest part of the server's
+    per-update work, while the rounding it avoids, about n·2⁻²⁴ relative after n updates, is far
+    below the noise between clients' deltas.
     """
 
     def __init__(self, reference: Mapping[str, torch.Tensor]) -> None:
@@ -56,10 +56,10 @@ class DeltaAccumulator:
         self.num_updates += 1
 
     def weighted_mean(self) -> State:
-        """Σ nᵢ·Δᵢ / Σ nᵢ in float64."""
+        """Σ nᵢ·Δᵢ / Σ nᵢ, as new tensors."""
         if self.total_examples == 0:
             raise ValueError("no update was accumulated")
-        return {name: total.to(torch.float64).div_(self.total_examples) for name, total in self._weighted_sum.items()}
+        return {name: total / self.total_examples for name, total in self._weighted_sum.items()}
 
 
 class FedAvg:
@@ -83,7 +83,7 @@ class FedAvg:
 
     def aggregate(self, global_state: Mapping[str, torch.Tensor], accumulator: DeltaAccumulator) -> State:
         """The next global model from the current one and the round's accumulated deltas."""
-        step = accumulator.weighted_mean()  # fresh float64 tensors, updated in place below
+        step = accumulator.weighted_mean()  # new tensors, updated in place below
         if self.server_momentum > 0.0:
             for name, mean in step.items():
                 previous = self._momentum.get(name)
@@ -98,7 +98,7 @@ class FedAvg:
         return {name: tensor.clone() for name, tensor in self._momentum.items()}
 
     def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
-        self._momentum = {name: tensor.to(torch.float64).clone() for name, tensor in state.items()}
+        self._momentum = {name: tensor.clone() for name, tensor in state.items()}
 
 
 class FedProx(FedAvg):
