@@ -31,8 +31,8 @@ processes):
   the update.
 * overhead (c), the headline and the goal's "round time minus the slowest client's work": round
   time minus the slowest client's own work. What remains is the server's: task dispatch, its
-  processing of the last update (decode, validate, journal with fsync, accumulate), close
-  detection, aggregation, commit and publishing the new model.
+  processing of the last update (parse, decode, validate, journal flushed to disk,
+  accumulate), close detection, aggregation, commit and publishing the new model.
 * overhead (a), strict: round time minus the slowest client's compute alone, so the model and
   update transfers count as overhead too (server-side that is the server serving them).
 * overhead (b), lenient: round time minus the slowest client's end-to-end time. It credits even
