@@ -8,6 +8,7 @@ windows are cut from each part separately so none straddles the split.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -57,6 +58,25 @@ class SceneRows(NamedTuple):
 
 Split = Literal["train", "test"]
 RowSplits = tuple[list[SceneRows], list[SceneRows]]  # the train scenes' rows, the test scenes' rows
+WindowSplits = tuple[list[SceneWindow], list[SceneWindow]]  # the train windows, the test windows
+
+
+class SplitsOnceProvider(ABC):
+    """A provider whose train and test windows come from one computation, run on first use."""
+
+    @abstractmethod
+    def _compute_splits(self) -> WindowSplits:
+        """Both splits' windows; called at most once."""
+
+    @cached_property
+    def _splits(self) -> WindowSplits:
+        return self._compute_splits()
+
+    def train_windows(self) -> list[SceneWindow]:
+        return self._splits[0]
+
+    def test_windows(self) -> list[SceneWindow]:
+        return self._splits[1]
 
 
 @runtime_checkable
@@ -100,7 +120,7 @@ def annotation_windows(part: SceneRows, split: Split) -> list[SceneWindow]:
     return windows_from_rows(part.rows, part.scene)
 
 
-def split_by_time(rows: np.ndarray, scene: str) -> tuple[list[SceneWindow], list[SceneWindow]]:
+def split_by_time(rows: np.ndarray, scene: str) -> WindowSplits:
     """Windows of the first ``TRAIN_FRACTION`` of the time span and of the rest."""
     train, test = split_scene_by_time(SceneRows(scene, rows))
     return annotation_windows(train, "train"), annotation_windows(test, "test")
@@ -124,7 +144,7 @@ SceneWindower = Callable[[SceneRows, Split], list[SceneWindow]]
 
 def windows_of_splits(
     splits: RowSplits, source: str, windows_of: SceneWindower = annotation_windows
-) -> tuple[list[SceneWindow], list[SceneWindow]]:
+) -> WindowSplits:
     """The train and the test windows of every scene's rows; an error when either has none."""
     train_parts, test_parts = splits
     train = [window for part in train_parts for window in windows_of(part, "train")]
@@ -132,7 +152,7 @@ def windows_of_splits(
     return require_windows(train, "train", source), require_windows(test, "test", source)
 
 
-class SyntheticCrowdProvider:
+class SyntheticCrowdProvider(SplitsOnceProvider):
     """Windows of one simulated scene of a crowd domain; simulated once, on first use."""
 
     def __init__(self, domain: str, seed: int, duration_s: float = DEFAULT_DURATION_S) -> None:
@@ -160,15 +180,8 @@ class SyntheticCrowdProvider:
         train, test = split_scene_by_time(SceneRows(f"{self._domain}-seed{self.seed}", rows))
         return [train], [test]
 
-    @cached_property
-    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    def _compute_splits(self) -> WindowSplits:
         return windows_of_splits(self.row_splits(), self.description)
-
-    def train_windows(self) -> list[SceneWindow]:
-        return self._splits[0]
-
-    def test_windows(self) -> list[SceneWindow]:
-        return self._splits[1]
 
 
 @dataclass(frozen=True)
@@ -192,7 +205,7 @@ def _deal(files: list[Path], index: int, num_clients: int) -> list[_FileSlice]:
     return [_FileSlice(path, index / num_clients, (index + 1) / num_clients) for path in files]
 
 
-class EthUcyFilesProvider:
+class EthUcyFilesProvider(SplitsOnceProvider):
     """Windows of ETH/UCY-format files: a folder, a Social GAN ``train/``+``test/`` folder, or a file.
 
     With ``train/`` and ``test/`` subfolders those splits are used (``val/`` is ignored);
@@ -228,15 +241,8 @@ class EthUcyFilesProvider:
             return [train for train, _ in halves], [test for _, test in halves]
         return [part.rows() for part in self._parts], [part.rows() for part in self._test_parts]
 
-    @cached_property
-    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    def _compute_splits(self) -> WindowSplits:
         return windows_of_splits(self.row_splits(), self._description)
-
-    def train_windows(self) -> list[SceneWindow]:
-        return self._splits[0]
-
-    def test_windows(self) -> list[SceneWindow]:
-        return self._splits[1]
 
 
 def client_seed(seed: int, index: int) -> int:

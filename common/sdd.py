@@ -21,13 +21,12 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, replace
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from fedvru.common.datasets import require_windows, split_by_time
+from fedvru.common.datasets import SplitsOnceProvider, WindowSplits, require_windows, split_by_time
 from fedvru.common.ethucy import windows_from_rows
 from fedvru.common.windows import SceneWindow
 
@@ -146,7 +145,7 @@ def label_windows(windows: list[SceneWindow], labels_by_id: Mapping[int, str]) -
 
 def labelled_time_splits(
     rows: np.ndarray, scene: str, labels_by_id: Mapping[int, str], source: str
-) -> tuple[list[SceneWindow], list[SceneWindow]]:
+) -> WindowSplits:
     """Train and test windows of one labelled scene, cut by time (``split_by_time``); each must exist."""
     train, test = split_by_time(rows, scene)
     return (
@@ -175,7 +174,7 @@ def load_sdd_video(
     return label_windows(windows_from_rows(tracks.rows, sdd_scene_name(scene, video)), tracks.labels_by_id)
 
 
-class SddProvider:
+class SddProvider(SplitsOnceProvider):
     """One SDD video as a client's data, split by time 80/20; read on first use.
 
     The split needs at least ``common.datasets.MIN_DURATION_S`` (40 s) of video for the test part
@@ -193,15 +192,8 @@ class SddProvider:
     def domain(self) -> str:
         return f"sdd-{self._scene}"
 
-    @cached_property
-    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    def _compute_splits(self) -> WindowSplits:
         tracks = read_sdd_video(self._root, self._scene, self._video, self._classes)
         return labelled_time_splits(
             tracks.rows, sdd_scene_name(self._scene, self._video), tracks.labels_by_id, f"SDD {self._scene}/{self._video}"
         )
-
-    def train_windows(self) -> list[SceneWindow]:
-        return self._splits[0]
-
-    def test_windows(self) -> list[SceneWindow]:
-        return self._splits[1]

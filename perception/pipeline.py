@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fedvru.common.datasets import AnnotationShard, SceneRows, Split, windows_of_splits
+from fedvru.common.datasets import AnnotationShard, SceneRows, Split, SplitsOnceProvider, WindowSplits, windows_of_splits
 from fedvru.common.ethucy import (
     TrajectoryFileError,
     infer_frame_step,
@@ -715,7 +715,7 @@ def perceive_on_vehicle(
     return result
 
 
-class PerceptionProvider:
+class PerceptionProvider(SplitsOnceProvider):
     """A vehicle's client data from what its camera saw: the chain runs once, on first use.
 
     Trajectories stay on the vehicle; with ``keep_dir`` they are also written there (tracks.csv,
@@ -744,23 +744,16 @@ class PerceptionProvider:
     def result(self) -> PerceptionResult:
         return perceive_on_vehicle(self.source, self.calibration, self.config, self.keep_dir)
 
-    @cached_property
-    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    def _compute_splits(self) -> WindowSplits:
         result = self.result
         return labelled_time_splits(
             result.trajectory_rows, result.scene, result.trajectory_labels,
             f"perception of {result.scene} ({result.num_frames} frames)",
         )
 
-    def train_windows(self) -> list[SceneWindow]:
-        return self._splits[0]
-
-    def test_windows(self) -> list[SceneWindow]:
-        return self._splits[1]
-
 
 @dataclass(eq=False)
-class PerceivedShardProvider:
+class PerceivedShardProvider(SplitsOnceProvider):
     """A simulated vehicle's shard as its camera would have seen it: emulated detections of the
     annotations through a virtual camera → SORT → trajectories, so it trains on the same chain's
     output as a real vehicle does; the chain runs once, on first use.
@@ -793,16 +786,9 @@ class PerceivedShardProvider:
         keep_dir = None if self.keep_dir is None else self.keep_dir / f"{part.scene}-{split}"
         return perceive_on_vehicle(source, calibration, self.config, keep_dir).windows()
 
-    @cached_property
-    def _splits(self) -> tuple[list[SceneWindow], list[SceneWindow]]:
+    def _compute_splits(self) -> WindowSplits:
         source = f"perception of {self.shard.description}"
         return windows_of_splits(self.shard.row_splits(), source, self._perceived_windows)
-
-    def train_windows(self) -> list[SceneWindow]:
-        return self._splits[0]
-
-    def test_windows(self) -> list[SceneWindow]:
-        return self._splits[1]
 
 
 def perceive_to_directory(
