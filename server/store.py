@@ -229,10 +229,13 @@ class StateStore:
             )
             db.execute("INSERT INTO models VALUES (0, ?, 0, ?, ?, NULL)", (digest, time.time(), len(payload)))
 
+    def _latest_version(self) -> int:
+        return int(self._query("SELECT MAX(version) FROM models")[0][0])
+
     def latest_model(self) -> ModelSnapshot:
-        version = int(self._query("SELECT MAX(version) FROM models")[0][0])
-        digest, round_number, _, _ = self._model_row(version)
-        message = tensor_pb2.ModelState.FromString(self.model_file_bytes(version))
+        version = self._latest_version()
+        digest, round_number, model_bytes, _ = self._model_row(version)
+        message = tensor_pb2.ModelState.FromString(read_prefix(self._model_path(version), model_bytes))
         state = decode_state(message.tensors)
         if state_sha256(state) != digest:
             raise RuntimeError(f"model file of version {version} does not match its recorded hash {digest}")
@@ -246,8 +249,7 @@ class StateStore:
 
     def model_file_bytes(self, version: int) -> bytes:
         """The serialized ModelState of one of the last KEEP_MODEL_FILES versions, as stored."""
-        latest = int(self._query("SELECT MAX(version) FROM models")[0][0])
-        if version <= latest - KEEP_MODEL_FILES:
+        if version <= self._latest_version() - KEEP_MODEL_FILES:
             raise RuntimeError(f"model version {version} was overwritten; the last {KEEP_MODEL_FILES} versions are kept")
         return read_prefix(self._model_path(version), self._model_row(version)[2])
 
