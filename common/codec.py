@@ -87,6 +87,12 @@ _FP32 = _BY_TORCH[torch.float32]
 _INT8 = _BY_TORCH[torch.int8]
 
 
+def dtype_proto(dtype: torch.dtype) -> int:
+    """The ``tensor_pb2.DType`` value of a torch dtype (DTYPE_UNSPECIFIED if it has none)."""
+    spec = _BY_TORCH.get(dtype)
+    return spec.proto if spec is not None else tensor_pb2.DTYPE_UNSPECIFIED
+
+
 def _error(name: str, problem: str) -> CodecError:
     return CodecError(f"tensor {name!r}: {problem}")
 

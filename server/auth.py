@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fedvru.server.errors import ErrorKind, RequestRejected
-from fedvru.server.service import CLIENT_ID_PATTERN
+from fedvru.server.validation import CLIENT_ID_PATTERN
 
 log = logging.getLogger(__name__)
 

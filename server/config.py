@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 from fedvru.common.config import require, setting
+from fedvru.common.retry_policy import reconnect_window_s
 
 EncodingName = Literal["raw", "fp16", "int8", "topk"]
 
@@ -49,7 +51,22 @@ class ServerConfig:
     no_task_retry_s: float = setting(0.5, "retry hint sent with an empty pull")
     chunk_bytes: int = setting(1 << 20, "bytes per model download chunk")
     max_chunk_bytes: int = setting(4 << 20, "largest upload chunk accepted")
-    max_update_bytes: int = setting(256 << 20, "largest serialized update accepted")
+    max_update_bytes: int = setting(
+        256 << 20, "largest serialized update accepted (each update is also bounded by the model's own encoded size)"
+    )
+    max_update_l2_norm: float = setting(
+        1000.0,
+        "refuse an update whose delta has a larger L2 norm (reason 'update_norm'): one vehicle's pull on the "
+        "model is bounded and the weighted sum cannot overflow",
+    )
+    max_examples_per_client: int = setting(
+        10_000_000, "largest train or test example count a vehicle may register: the cap on its aggregation weight"
+    )
+    resume_grace_s: float = setting(
+        reconnect_window_s(),
+        "after a restart, the open round stays open at least this long so vehicles can deliver finished work "
+        "(default: the reconnect window of vehicles with default retry settings)",
+    )
     grpc_workers: int = setting(64, "gRPC worker threads (each waiting pull holds one)")
     tls_cert_file: Path | None = setting(None, "server certificate chain (PEM); with tls_key_file it turns on TLS")
     tls_key_file: Path | None = setting(None, "private key (PEM) of tls_cert_file")
@@ -82,8 +99,24 @@ class ServerConfig:
         require(self.max_long_poll_s > 0 and self.no_task_retry_s >= 0, "long-poll settings must be positive")
         require(0 < self.chunk_bytes <= self.max_chunk_bytes, "chunk_bytes must be in (0, max_chunk_bytes]")
         require(self.max_update_bytes > 0, "max_update_bytes must be > 0")
+        require(math.isfinite(self.max_update_l2_norm) and self.max_update_l2_norm > 0, "max_update_l2_norm must be finite and > 0")
+        require(self.max_examples_per_client >= 1, "max_examples_per_client must be >= 1")
+        require(math.isfinite(self.resume_grace_s) and self.resume_grace_s >= 0, "resume_grace_s must be finite and >= 0")
         require(self.grpc_workers >= 4, "grpc_workers must be >= 4")
         require(0 <= self.metrics_port < 65536, "metrics_port must be a port number")
+        listen_host, _, listen_port = self.listen_address.rpartition(":")
+        require(bool(listen_host), f"listen_address {self.listen_address!r} is not HOST:PORT (like 0.0.0.0:50051)")
+        require(
+            listen_port.isascii() and listen_port.isdigit(),
+            f"listen_address {self.listen_address!r}: port {listen_port!r} is not a number",
+        )
+        # gRPC would take 70000 as port 4464
+        require(int(listen_port) < 65536, f"listen_address {self.listen_address!r}: port {listen_port} is above 65535")
+        require(bool(self.metrics_address), "metrics_address is empty: name a host (0.0.0.0: every interface)")
+        require(
+            self.metrics_address.count(":") != 1,  # IPv6 addresses have two or more
+            f"metrics_address {self.metrics_address!r} names a port: give the host alone, the port is metrics_port",
+        )
         try:
             hparams = json.loads(self.model_hparams_json)
         except json.JSONDecodeError as error:

@@ -10,17 +10,12 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
-import torch
-from google.protobuf.message import DecodeError
-
-from fedvru.common.codec import CodecError, all_finite, decode_state
 from fedvru.proto import tensor_pb2
 from fedvru.server.config import ServerConfig
 from fedvru.server.errors import ErrorKind, RequestRejected
@@ -40,15 +35,20 @@ from fedvru.server.store import (
 )
 from fedvru.server.strategy import ClientFitSettings, DeltaAccumulator, FedAvg
 from fedvru.server.telemetry import ServerTelemetry
+from fedvru.server.validation import (
+    check_evaluation_values,
+    check_registration,
+    check_update_message,
+    decode_delta,
+    first_non_finite,
+    parse_update,
+    update_size_bound,
+)
 
 log = logging.getLogger(__name__)
 
-CLIENT_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 KIND_FIT = "fit"
 KIND_EVALUATE = "evaluate"
-# After a restart, a round whose deadline passed while the server was down stays open this
-# long so that clients can reconnect and upload what they finished.
-RESUME_GRACE_S = 5.0
 _LONG_POLL_SLICE_S = 0.5
 
 
@@ -115,30 +115,6 @@ def _check_example_count(claimed: int, registered: int) -> None:
         )
 
 
-def validate_update_tensors(
-    tensors: Mapping[str, torch.Tensor], reference: Mapping[str, torch.Tensor]
-) -> None:
-    """Raise RequestRejected unless ``tensors`` has exactly the model's names, shapes and float dtypes."""
-    unknown = sorted(set(tensors) - set(reference))
-    if unknown:
-        raise _reject(ErrorKind.INVALID_ARGUMENT, "unknown_tensor", f"update has unknown tensor(s): {', '.join(unknown[:5])}")
-    missing = sorted(set(reference) - set(tensors))
-    if missing:
-        raise _reject(ErrorKind.INVALID_ARGUMENT, "missing_tensor", f"update lacks tensor(s): {', '.join(missing[:5])}")
-    for name, tensor in tensors.items():
-        expected = reference[name]
-        if tuple(tensor.shape) != tuple(expected.shape):
-            raise _reject(
-                ErrorKind.INVALID_ARGUMENT,
-                "wrong_shape",
-                f"tensor {name} has shape {tuple(tensor.shape)}, the model has {tuple(expected.shape)}",
-            )
-        if not tensor.is_floating_point():
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "wrong_dtype", f"tensor {name} has dtype {tensor.dtype}, not a float type")
-        if not all_finite(tensor):
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", f"tensor {name} holds NaN or Inf values")
-
-
 class FederationService:
     """Everything the server does, called by the transport and by the round driver thread."""
 
@@ -165,6 +141,8 @@ class FederationService:
         self._told_finished: set[str] = set()
         snapshot = store.latest_model()
         self._install_model(snapshot, store.model_file_bytes(snapshot.version))
+        # Versions share the architecture, so the bound of the first holds for all.
+        self.max_update_bytes = min(config.max_update_bytes, update_size_bound(snapshot.state))
         strategy.load_state_dict(store.strategy_state(snapshot.version))
         self._completed_rounds = store.completed_rounds()
         self._open: _OpenPhase | None = None
@@ -204,16 +182,17 @@ class FederationService:
     def register(self, registration: ClientRecord) -> str:
         """Admit a client (an empty id gets a fresh one); returns its id."""
         client_id = registration.client_id or uuid.uuid4().hex
-        if not CLIENT_ID_PATTERN.fullmatch(client_id):
-            raise _reject(
-                ErrorKind.INVALID_ARGUMENT, "bad_client_id", f"client id {client_id[:80]!r} is not 1-64 of [A-Za-z0-9._-]"
-            )
-        if registration.num_train_examples < 0 or registration.num_test_examples < 0:
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "bad_example_count", "example counts must be >= 0")
+        check_registration(
+            client_id,
+            registration.domain,
+            (registration.num_train_examples, registration.num_test_examples),
+            self.config.max_examples_per_client,
+        )
+        encodings = set(registration.encodings)
         known_encodings = set(tensor_pb2.Encoding.values()) - {tensor_pb2.ENCODING_UNSPECIFIED}
-        if not set(registration.encodings) <= known_encodings:
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "bad_encoding", f"unknown encoding(s) {sorted(registration.encodings)}")
-        record = replace(registration, client_id=client_id, domain=registration.domain[:64])
+        if not encodings <= known_encodings:
+            raise _reject(ErrorKind.INVALID_ARGUMENT, "bad_encoding", f"unknown encoding(s) {sorted(encodings - known_encodings)[:5]}")
+        record = replace(registration, client_id=client_id, encodings=tuple(sorted(encodings)))
         self._store.save_client(record)
         with self._cond:
             self._clients[client_id] = record
@@ -357,35 +336,42 @@ class FederationService:
             )
 
     def submit_update(self, client_id: str, task_id: str, payload: bytes) -> None:
-        """Validate, journal and accumulate one client update; raise RequestRejected otherwise."""
+        """Validate, journal and accumulate one client update; raise RequestRejected otherwise.
+
+        The payload is parsed and checked without any lock held: its size was bounded by the
+        model's (``max_update_bytes``) before it was read, so one vehicle's hostile update costs
+        at most what an honest one does, and never delays another vehicle's.
+        """
         task: TaskRecord | None = None
         try:
             client = self._require_client(client_id)
-            with self._compute_lock:
-                try:
-                    update = tensor_pb2.ModelUpdate.FromString(payload)
-                except DecodeError:
-                    raise _reject(ErrorKind.INVALID_ARGUMENT, "malformed_message", "update bytes are not a ModelUpdate message") from None
-                if update.task_id != task_id:
-                    raise _reject(
-                        ErrorKind.INVALID_ARGUMENT, "task_mismatch", f"update names task {update.task_id[:80]!r}, header {task_id!r}"
-                    )
-                task = self._check_task(client_id, task_id, KIND_FIT, update.round)
-                if update.base_model_version != task.model_version:
-                    raise _reject(
-                        ErrorKind.FAILED_PRECONDITION,
-                        "stale_base",
-                        f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
-                    )
-                _check_example_count(update.num_examples, client.num_train_examples)
-                started = time.perf_counter()
-                with self._cond:
-                    self._check_still_open(task, self._store.is_accepted)
-                    base_state = self._global_state
-                delta = self._decode_delta(update, base_state)
+            if len(payload) > self.max_update_bytes:
+                raise _reject(
+                    ErrorKind.RESOURCE_EXHAUSTED,
+                    "oversized_update",
+                    f"update of {len(payload)} bytes exceeds the {self.max_update_bytes} bytes any update of this model can take",
+                )
+            update = parse_update(payload)
+            if update.task_id != task_id:
+                raise _reject(
+                    ErrorKind.INVALID_ARGUMENT, "task_mismatch", f"update names task {update.task_id[:80]!r}, header {task_id[:80]!r}"
+                )
+            task = self._check_task(client_id, task_id, KIND_FIT, update.round)
+            if update.base_model_version != task.model_version:
+                raise _reject(
+                    ErrorKind.FAILED_PRECONDITION,
+                    "stale_base",
+                    f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
+                )
+            _check_example_count(update.num_examples, client.num_train_examples)
+            with self._cond:
+                self._check_still_open(task, self._store.is_accepted)
+                base_state = self._global_state
+            check_update_message(update, base_state)
             train_loss = update.metrics.get("train_loss")
-            if train_loss is not None and not math.isfinite(train_loss):
-                raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", "metric train_loss is NaN or Inf")
+            with self._compute_lock:
+                started = time.perf_counter()
+                delta = decode_delta(update, base_state, self.config.max_update_l2_norm)
             accepted = AcceptedUpdate(task.task_id, client_id, int(update.num_examples), train_loss, len(payload))
             with self._cond:
                 self._check_still_open(task, self._store.is_accepted)
@@ -412,19 +398,6 @@ class FederationService:
             raise self._count_rejection(error, task) from None
 
     @staticmethod
-    def _decode_delta(update: tensor_pb2.ModelUpdate, base_state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        if update.kind not in (tensor_pb2.UPDATE_KIND_DELTA, tensor_pb2.UPDATE_KIND_FULL):
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "bad_update_kind", f"update kind {update.kind} is neither FULL nor DELTA")
-        try:
-            tensors = decode_state(update.tensors, require_finite=False)
-        except CodecError as error:
-            raise _reject(ErrorKind.INVALID_ARGUMENT, "malformed_tensor", str(error)) from None
-        validate_update_tensors(tensors, base_state)
-        if update.kind == tensor_pb2.UPDATE_KIND_FULL:
-            return {name: tensors[name].to(base.dtype) - base for name, base in base_state.items()}
-        return {name: tensors[name].to(base.dtype) for name, base in base_state.items()}
-
-    @staticmethod
     def _record_accepted(phase: _OpenPhase, accepted: AcceptedUpdate) -> None:
         """Count an update whose delta is in the phase's accumulator."""
         phase.done.add(accepted.task_id)
@@ -438,9 +411,7 @@ class FederationService:
         try:
             client = self._require_client(report.client_id)
             task = self._check_task(report.client_id, report.task_id, KIND_EVALUATE, report.round)
-            values = (report.ade_m, report.fde_m, report.loss)
-            if not all(math.isfinite(v) for v in values) or report.ade_m < 0 or report.fde_m < 0:
-                raise _reject(ErrorKind.INVALID_ARGUMENT, "non_finite", f"evaluation values {values} must be finite, ADE/FDE >= 0")
+            check_evaluation_values(report.ade_m, report.fde_m, report.loss)
             _check_example_count(report.num_examples, client.num_test_examples)
             with self._cond:
                 self._check_still_open(task, self._store.is_evaluated)
@@ -560,17 +531,17 @@ class FederationService:
         self._telemetry.round_duration.observe(now - record.started_unix)
         self._telemetry.clients_selected.set(0)
         if accepted < self.config.min_fit_results:
-            self._store.close_round(record, PHASE_FAILED)
-            self._store.release_update_slots(record)
-            self._telemetry.rounds_failed.inc()
-            self._open = None
-            log.warning(
-                "round %d attempt %d failed: %d of %d required updates by the deadline",
-                record.round, record.attempt, accepted, self.config.min_fit_results,
-            )
+            self._fail_attempt(record, f"{accepted} of {self.config.min_fit_results} required updates by the deadline")
             return
         assert phase.accumulator is not None
+        strategy_before = self._strategy.state_dict()
         new_state = self._strategy.aggregate(self._global_state, phase.accumulator)
+        broken = first_non_finite(new_state)
+        if broken is not None:  # every update was finite and bounded, so only extreme settings get here
+            self._strategy.load_state_dict(strategy_before)
+            self._telemetry.aggregates_refused.inc()
+            self._fail_attempt(record, f"the aggregate of {accepted} updates holds NaN or Inf in tensor {broken}; not committed")
+            return
         evaluate = self.config.eval_every > 0 and record.round % self.config.eval_every == 0
         snapshot, payload = self._store.commit_round(
             record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
@@ -591,6 +562,14 @@ class FederationService:
             self._start_evaluation(record)
         else:
             self._completed_rounds = record.round
+
+    def _fail_attempt(self, record: RoundRecord, why: str) -> None:
+        """Close the fit attempt without a new model; the round is retried as a new attempt."""
+        self._store.close_round(record, PHASE_FAILED)
+        self._store.release_update_slots(record)
+        self._telemetry.rounds_failed.inc()
+        self._open = None
+        log.warning("round %d attempt %d failed: %s", record.round, record.attempt, why)
 
     def _install_model(self, snapshot: ModelSnapshot, payload: bytes) -> None:
         self._global_version = snapshot.version
@@ -647,14 +626,15 @@ class FederationService:
         record = self._store.open_round_record()
         if record is None:
             return
-        record.deadline_unix = max(record.deadline_unix, self._clock() + RESUME_GRACE_S)
+        record.deadline_unix = max(record.deadline_unix, self._clock() + self.config.resume_grace_s)
         if record.phase == PHASE_FIT:
             tasks = self._store.tasks(record.round, record.attempt, KIND_FIT)
             accumulator = DeltaAccumulator(self._global_state)
             phase = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=accumulator)
             for accepted in self._store.accepted_updates(record.round, record.attempt):
-                update = tensor_pb2.ModelUpdate.FromString(self._store.update_payload(accepted.task_id))
-                accumulator.add(self._decode_delta(update, self._global_state), accepted.num_examples)
+                update = parse_update(self._store.update_payload(accepted.task_id))
+                # acknowledged updates count whatever the limits are now: no norm bound on replay
+                accumulator.add(decode_delta(update, self._global_state, math.inf), accepted.num_examples)
                 self._record_accepted(phase, accepted)
             self._open = phase
             log.info("resumed round %d with %d journaled update(s)", record.round, len(phase.done))

@@ -15,7 +15,12 @@ class ServerTelemetry:
         r = self.registry
         self.current_round = Gauge("fedvru_round_current", "Round currently open (or last completed)", registry=r)
         self.rounds_completed = Counter("fedvru_rounds_completed_total", "Rounds that produced a new model", registry=r)
-        self.rounds_failed = Counter("fedvru_rounds_failed_total", "Round attempts that missed their quorum", registry=r)
+        self.rounds_failed = Counter(
+            "fedvru_rounds_failed_total", "Round attempts that missed their quorum or whose aggregate was refused", registry=r
+        )
+        self.aggregates_refused = Counter(
+            "fedvru_aggregates_refused_total", "Aggregates not committed because they held NaN or Inf", registry=r
+        )
         self.round_duration = Histogram(
             "fedvru_round_duration_seconds", "Fit phase duration", buckets=ROUND_DURATION_BUCKETS_S, registry=r
         )

@@ -46,6 +46,9 @@ STATUS_OF_KIND = {
 # Refusals worth a log line: someone presenting bad credentials or acting as another vehicle.
 LOGGED_KINDS = frozenset({ErrorKind.UNAUTHENTICATED, ErrorKind.PERMISSION_DENIED})
 AUTHORIZATION_METADATA = "authorization"
+# Trailing metadata of every refusal: the reason label, so a vehicle can tell "this task is over"
+# from "this vehicle is unknown" without parsing the human-readable details.
+REASON_METADATA = "fedvru-reason"
 COMMON_NAME_PROPERTY = "x509_common_name"
 
 UPDATE_KIND_OF_NAME = {
@@ -144,11 +147,15 @@ def assemble_upload(
         raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "missing_header", "the first upload chunk must be the header")
     header = first.header
     client_id = caller.client_id(header.client_id)
-    if not 0 < header.total_bytes <= max_update_bytes:
+    if header.total_bytes <= 0:
+        raise RequestRejected(
+            ErrorKind.INVALID_ARGUMENT, "bad_total_bytes", f"header announces {header.total_bytes} bytes; an update has at least 1"
+        )
+    if header.total_bytes > max_update_bytes:
         raise RequestRejected(
             ErrorKind.RESOURCE_EXHAUSTED,
             "oversized_update",
-            f"update of {header.total_bytes} bytes is outside 1..{max_update_bytes} bytes",
+            f"update of {header.total_bytes} bytes exceeds the {max_update_bytes} bytes any update of this model can take",
         )
     parts: list[bytes] = []
     received = 0
@@ -201,20 +208,22 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
 
     def _admit(self, request: Any, context: grpc.ServicerContext) -> Caller:
         """Who is calling; raises RequestRejected for bad credentials, then for unparsable request bytes."""
-        caller = ANYBODY
-        if self._authenticator is not None:
-            authorization = next(
-                (value for key, value in context.invocation_metadata() if key == AUTHORIZATION_METADATA), None
-            )
-            names = context.auth_context().get(COMMON_NAME_PROPERTY, [])
-            caller = self._authenticator.authenticate(authorization, names[0].decode() if names else None)
+        caller = self._authenticate(context)
         _check_parsed(request)
         return caller
+
+    def _authenticate(self, context: grpc.ServicerContext) -> Caller:
+        if self._authenticator is None:
+            return ANYBODY
+        authorization = next((value for key, value in context.invocation_metadata() if key == AUTHORIZATION_METADATA), None)
+        names = context.auth_context().get(COMMON_NAME_PROPERTY, [])
+        return self._authenticator.authenticate(authorization, names[0].decode() if names else None)
 
     def _refuse(self, method_name: str, error: RequestRejected, context: grpc.ServicerContext) -> NoReturn:
         self._telemetry.requests_rejected.labels(method=method_name, reason=error.reason).inc()
         if error.kind in LOGGED_KINDS:
             log.info("refused %s from %s: %s", method_name, context.peer(), error.message)
+        context.set_trailing_metadata(((REASON_METADATA, error.reason),))
         context.abort(STATUS_OF_KIND[error.kind], error.message)
 
     @_rpc
@@ -284,10 +293,14 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
     def UploadUpdate(
         self, request_iterator: Iterator[federation_pb2.UpdateChunk], context: grpc.ServicerContext, caller: Caller
     ) -> federation_pb2.UploadResponse:
-        config = self._service.config
         client_id, header, payload = assemble_upload(
-            request_iterator, caller=caller, max_chunk_bytes=config.max_chunk_bytes, max_update_bytes=config.max_update_bytes
+            request_iterator,
+            caller=caller,
+            max_chunk_bytes=self._service.config.max_chunk_bytes,
+            max_update_bytes=self._service.max_update_bytes,
         )
+        # A stream can stay open for minutes: a vehicle revoked meanwhile must not get its upload in.
+        self._authenticate(context)
         self._service.submit_update(client_id, header.task_id, payload)
         return federation_pb2.UploadResponse(accepted=True, detail=f"task {header.task_id} accepted")
 

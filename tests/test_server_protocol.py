@@ -226,10 +226,7 @@ def test_framing_identity_and_garbage_requests_are_refused(open_round, raw_clien
         header=federation_pb2.UpdateHeader(client_id=client.client_id, task_id=task.task_id, total_bytes=1 << 40)
     )
     _expect(lambda: upload([huge]), grpc.StatusCode.RESOURCE_EXHAUSTED, "bytes")
-    big = federation_pb2.UpdateChunk(
-        header=federation_pb2.UpdateHeader(client_id=client.client_id, task_id=task.task_id, total_bytes=5 << 20)
-    )
-    _expect(lambda: upload([big, federation_pb2.UpdateChunk(data=b"\0" * (5 << 20))]), grpc.StatusCode.RESOURCE_EXHAUSTED, "chunk")
+    _expect(lambda: upload([header, federation_pb2.UpdateChunk(data=b"\0" * (5 << 20))]), grpc.StatusCode.RESOURCE_EXHAUSTED, "chunk")
     stranger = federation_pb2.UpdateChunk(
         header=federation_pb2.UpdateHeader(client_id="nobody", task_id=task.task_id, total_bytes=len(payload))
     )
