@@ -139,6 +139,7 @@ class FederationService:
         self._clients: dict[str, ClientRecord] = store.clients()
         self._last_seen: dict[str, float] = {}
         self._told_finished: set[str] = set()
+        self._late_tasks: set[str] = set()
         snapshot = store.latest_model()
         self._install_model(snapshot, store.model_file_bytes(snapshot.version))
         # Versions share the architecture, so the bound of the first holds for all.
@@ -325,12 +326,14 @@ class FederationService:
         if duplicate:
             raise _reject(ErrorKind.ALREADY_EXISTS, "duplicate", f"task {task.task_id} already has an accepted result")
         if not open_task:
-            self._telemetry.updates_late.inc()
-            record = self._open.record if self._open is not None else None
-            if record is not None and (record.round, record.attempt) == (task.round, task.attempt):
-                self._open.bump("late")  # the fit phase closed; its row is rewritten when evaluation closes
-            else:
-                self._store.add_to_round_stat(task.round, task.attempt, "late", 1)
+            if task.task_id not in self._late_tasks:  # a vehicle repeating its late upload counts once
+                self._late_tasks.add(task.task_id)
+                self._telemetry.updates_late.inc()
+                record = self._open.record if self._open is not None else None
+                if record is not None and (record.round, record.attempt) == (task.round, task.attempt):
+                    self._open.bump("late")  # the fit phase closed; its row is rewritten when evaluation closes
+                else:
+                    self._store.add_to_round_stat(task.round, task.attempt, "late", 1)
             raise _reject(
                 ErrorKind.FAILED_PRECONDITION, "late", f"round {task.round} closed before task {task.task_id} reported"
             )

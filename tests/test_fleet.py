@@ -13,9 +13,14 @@ from pathlib import Path
 
 import pytest
 
+from fedvru.common.retry_policy import reconnect_window_s
 from conftest import REPO_ROOT, fedvru_process
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+# The kill -9 test's vehicles retry quickly, so the restarted server's grace derives from these.
+CLIENT_MAX_BACKOFF_S = 1.0
+CLIENT_RPC_TIMEOUT_S = 5.0
 
 
 def test_simulate_runs_a_fleet_and_ade_falls(tmp_path: Path) -> None:
@@ -44,6 +49,7 @@ def _server_args(state_dir: Path, port: int) -> list[str]:
         "--min-available-clients=2", "--min-fit-clients=2", "--min-fit-results=1", "--round-timeout-s=6",
         "--eval-every=0", "--metrics-port=0", "--heartbeat-interval-s=1", "--max-long-poll-s=2",
         '--model-hparams-json={"hidden_dim": 16, "embedding_dim": 8}', "--insecure",
+        f"--resume-grace-s={reconnect_window_s(CLIENT_MAX_BACKOFF_S, CLIENT_RPC_TIMEOUT_S)}",
     ]
 
 
@@ -51,7 +57,8 @@ def _client_args(tmp_path: Path, port: int, index: int, dropout: float) -> list[
     return [
         "fedvru.client", f"--server-address=127.0.0.1:{port}", f"--state-dir={tmp_path / f'vehicle-{index}'}",
         f"--shard-index={index}", "--num-shards=2", f"--dropout-probability={dropout}", "--long-poll-s=2",
-        "--initial-backoff-s=0.2", "--max-backoff-s=1", "--insecure",
+        "--initial-backoff-s=0.2", f"--max-backoff-s={CLIENT_MAX_BACKOFF_S}", f"--rpc-timeout-s={CLIENT_RPC_TIMEOUT_S}",
+        "--insecure",
     ]
 
 

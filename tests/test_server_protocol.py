@@ -82,8 +82,11 @@ def test_straggler_does_not_block_and_its_late_update_is_rejected(make_server, r
         slow.upload_delta(task_slow, slow_delta)
     assert late.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     assert "closed" in late.value.details()
+    with pytest.raises(grpc.RpcError) as repeated:  # a vehicle repeating its late upload is refused, counted once
+        slow.upload_delta(task_slow, slow_delta)
+    assert repeated.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     assert metric(server, "fedvru_updates_late_total") == 1
-    assert metric(server, "fedvru_updates_rejected_total", reason="late") == 1
+    assert metric(server, "fedvru_updates_rejected_total", reason="late") == 2
     assert metric(server, "fedvru_stragglers_total") == 1
     entry = server.service.history()[0]
     assert (entry["completed"], entry["stragglers"], entry["late"]) == (1, 1, 1)
