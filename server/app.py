@@ -54,7 +54,7 @@ def create_service(config: ServerConfig, telemetry: ServerTelemetry) -> Federati
     initial = build_model(config.model, config.model_hparams)
     store.initialize(config.model, config.model_hparams_json, {k: v.detach() for k, v in initial.state_dict().items()})
     strategy = build_strategy(
-        config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum
+        config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum, config.eval_every
     )
     return FederationService(config, store, strategy, telemetry)
 

@@ -19,7 +19,7 @@ from fedvru.common.models import TrajectoryModel, build_model
 from fedvru.common.training import LocalTrainingConfig, compute_update, evaluate
 from fedvru.common.windows import SceneWindow
 from fedvru.server.selection import sample_clients
-from fedvru.server.strategy import DeltaAccumulator, FedAvg
+from fedvru.server.strategy import Strategy
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ def run_inprocess_federation(
     model_name: str,
     model_hparams: Mapping[str, object],
     clients: Sequence[SimulatedClient],
-    strategy: FedAvg,
+    strategy: Strategy,
     plan: InProcessPlan,
     on_round: Callable[[dict[str, object]], None] | None = None,
 ) -> tuple[TrajectoryModel, list[dict[str, object]]]:
@@ -71,8 +71,6 @@ def run_inprocess_federation(
     global_model = build_model(model_name, hparams)
     global_state = {name: tensor.detach().clone() for name, tensor in global_model.state_dict().items()}
     by_name = {client.name: client for client in clients}
-    settings = strategy.fit_settings()
-    encoding = ENCODING_BY_NAME[settings.update_encoding]
     history: list[dict[str, object]] = []
     states_by_round: dict[int, dict[str, torch.Tensor]] = {}
     for round_number in range(1, plan.rounds + 1):
@@ -86,7 +84,8 @@ def run_inprocess_federation(
             attempt=1,
             phase="fit",
         )
-        accumulator = DeltaAccumulator(global_state)
+        settings = strategy.configure_fit(round_number)
+        accumulator = strategy.aggregator(global_state)
         loss_sum = 0.0
         for index, name in enumerate(selection.client_ids):
             local_model = build_model(model_name, hparams)
@@ -103,10 +102,10 @@ def run_inprocess_federation(
                 ),
                 send_delta=True,
             )
-            wire = encode_state(local.tensors, encoding, topk_fraction=settings.topk_fraction)
+            wire = encode_state(local.tensors, ENCODING_BY_NAME[settings.update_encoding], topk_fraction=settings.topk_fraction)
             accumulator.add(decode_state(wire), local.result.num_examples)
             loss_sum += local.result.mean_loss * local.result.num_examples
-        global_state = strategy.aggregate(global_state, accumulator)
+        global_state = strategy.aggregate_fit(global_state, accumulator)
         global_model.load_state_dict(global_state)
         entry: dict[str, object] = {
             "round": round_number,

@@ -33,7 +33,7 @@ from fedvru.server.store import (
     StateStore,
     TaskRecord,
 )
-from fedvru.server.strategy import ClientFitSettings, DeltaAccumulator, FedAvg
+from fedvru.server.strategy import Aggregator, ClientFitSettings, EvaluationResult, Strategy
 from fedvru.server.telemetry import ServerTelemetry
 from fedvru.server.validation import (
     check_evaluation_values,
@@ -86,7 +86,7 @@ class _OpenPhase:
     tasks: dict[str, TaskRecord]
     done: set[str] = field(default_factory=set)
     journaling: set[str] = field(default_factory=set)  # validated, being made durable
-    accumulator: DeltaAccumulator | None = None
+    accumulator: Aggregator | None = None
     loss_weighted_sum: float = 0.0
     loss_examples: int = 0
 
@@ -122,7 +122,7 @@ class FederationService:
         self,
         config: ServerConfig,
         store: StateStore,
-        strategy: FedAvg,
+        strategy: Strategy,
         telemetry: ServerTelemetry,
         clock: Callable[[], float] = time.time,
     ) -> None:
@@ -255,7 +255,7 @@ class FederationService:
             return None
         return TaskOffer(
             task=task,
-            settings=self._strategy.fit_settings(),
+            settings=self._strategy.configure_fit(task.round),
             model_sha256=self._global_sha256,
             deadline_in_s=max(0.0, self._open.record.deadline_unix - self._clock()),
         )
@@ -493,7 +493,7 @@ class FederationService:
             for cid in selection.client_ids
         ]
         self._store.open_round(record, tasks)
-        self._open = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=DeltaAccumulator(self._global_state))
+        self._open = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=self._strategy.aggregator(self._global_state))
         self._telemetry.clients_selected.set(len(tasks))
         self._refresh_gauges()
         log.info("round %d (attempt %d): %d clients selected", round_number, attempt, len(tasks))
@@ -538,14 +538,14 @@ class FederationService:
             return
         assert phase.accumulator is not None
         strategy_before = self._strategy.state_dict()
-        new_state = self._strategy.aggregate(self._global_state, phase.accumulator)
+        new_state = self._strategy.aggregate_fit(self._global_state, phase.accumulator)
         broken = first_non_finite(new_state)
         if broken is not None:  # every update was finite and bounded, so only extreme settings get here
             self._strategy.load_state_dict(strategy_before)
             self._telemetry.aggregates_refused.inc()
             self._fail_attempt(record, f"the aggregate of {accepted} updates holds NaN or Inf in tensor {broken}; not committed")
             return
-        evaluate = self.config.eval_every > 0 and record.round % self.config.eval_every == 0
+        evaluate = self._strategy.configure_evaluate(record.round)
         snapshot, payload = self._store.commit_round(
             record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
         )
@@ -609,20 +609,17 @@ class FederationService:
 
     def _close_evaluation(self, phase: _OpenPhase) -> None:
         record = phase.record
-        results = self._store.evaluations(record.round)
-        examples = sum(r.num_examples for r in results)
-        if examples:
-            ade = sum(r.ade_m * r.num_examples for r in results) / examples
-            fde = sum(r.fde_m * r.num_examples for r in results) / examples
-            self._telemetry.eval_ade.set(ade)
-            self._telemetry.eval_fde.set(fde)
-            record.stats.update(ade=ade, fde=fde, evaluated=len(results))
-        else:
-            record.stats.update(ade=None, fde=None, evaluated=0)
+        summary = self._strategy.aggregate_evaluate(
+            [EvaluationResult(r.num_examples, r.ade_m, r.fde_m, r.loss) for r in self._store.evaluations(record.round)]
+        )
+        if summary.ade_m is not None and summary.fde_m is not None:
+            self._telemetry.eval_ade.set(summary.ade_m)
+            self._telemetry.eval_fde.set(summary.fde_m)
+        record.stats.update(ade=summary.ade_m, fde=summary.fde_m, evaluated=summary.evaluated)
         self._store.close_round(record, PHASE_DONE)
         self._open = None
         self._completed_rounds = record.round
-        log.info("round %d evaluated by %d clients: ADE %s FDE %s", record.round, len(results), record.stats["ade"], record.stats["fde"])
+        log.info("round %d evaluated by %d clients: ADE %s FDE %s", record.round, summary.evaluated, summary.ade_m, summary.fde_m)
 
     def _resume(self) -> None:
         """Rebuild the open phase from the store after a restart, replaying the journal."""
@@ -632,7 +629,7 @@ class FederationService:
         record.deadline_unix = max(record.deadline_unix, self._clock() + self.config.resume_grace_s)
         if record.phase == PHASE_FIT:
             tasks = self._store.tasks(record.round, record.attempt, KIND_FIT)
-            accumulator = DeltaAccumulator(self._global_state)
+            accumulator = self._strategy.aggregator(self._global_state)
             phase = _OpenPhase(record, {t.task_id: t for t in tasks}, accumulator=accumulator)
             for accepted in self._store.accepted_updates(record.round, record.attempt):
                 update = parse_update(self._store.update_payload(accepted.task_id))

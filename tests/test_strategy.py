@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from fedvru.server.selection import sample_clients, target_count
-from fedvru.server.strategy import ClientFitSettings, DeltaAccumulator, FedAvg, FedProx, build_strategy
+from fedvru.server.strategy import ClientFitSettings, WeightedMean, FedAvg, FedProx, build_strategy
 
 SETTINGS = ClientFitSettings(
     proximal_mu=0.1, local_epochs=1, batch_size=8, learning_rate=1e-3, update_encoding="raw", topk_fraction=0.01,
@@ -20,10 +20,10 @@ def _state(*values: float) -> dict[str, torch.Tensor]:
 
 def test_weighted_mean_of_deltas_equals_hand_computation() -> None:
     global_state = _state(1.0, 2.0)
-    accumulator = DeltaAccumulator(global_state)
+    accumulator = WeightedMean(global_state)
     accumulator.add(_state(1.0, 0.0), num_examples=30)
     accumulator.add(_state(-1.0, 4.0), num_examples=10)
-    new = FedAvg(SETTINGS).aggregate(global_state, accumulator)
+    new = FedAvg(SETTINGS).aggregate_fit(global_state, accumulator)
     # (30·1 + 10·−1)/40 = 0.5 ; (30·0 + 10·4)/40 = 1.0 ; b: (30·2 + 10·−2)/40 = 1.0
     assert torch.allclose(new["w"], torch.tensor([1.5, 3.0]))
     assert torch.allclose(new["b"], torch.tensor([3.0]))
@@ -33,9 +33,9 @@ def test_weighted_mean_of_deltas_equals_hand_computation() -> None:
 
 def test_server_learning_rate_scales_the_mean_delta() -> None:
     global_state = _state(0.0, 0.0)
-    accumulator = DeltaAccumulator(global_state)
+    accumulator = WeightedMean(global_state)
     accumulator.add(_state(2.0, -4.0), num_examples=5)
-    new = FedAvg(SETTINGS, server_learning_rate=0.5).aggregate(global_state, accumulator)
+    new = FedAvg(SETTINGS, server_learning_rate=0.5).aggregate_fit(global_state, accumulator)
     assert torch.allclose(new["w"], torch.tensor([1.0, -2.0]))
 
 
@@ -43,39 +43,39 @@ def test_server_momentum_accumulates_and_round_trips_through_state() -> None:
     strategy = FedAvg(SETTINGS, server_momentum=0.5)
     state = _state(0.0, 0.0)
     for _ in range(2):
-        accumulator = DeltaAccumulator(state)
+        accumulator = WeightedMean(state)
         accumulator.add(_state(1.0, 1.0), num_examples=1)
-        state = strategy.aggregate(state, accumulator)
+        state = strategy.aggregate_fit(state, accumulator)
     # v1 = 1, v2 = 0.5·1 + 1 = 1.5 -> w = 2.5
     assert torch.allclose(state["w"], torch.tensor([2.5, 2.5]))
     restored = FedAvg(SETTINGS, server_momentum=0.5)
     restored.load_state_dict(strategy.state_dict())
-    accumulator = DeltaAccumulator(state)
+    accumulator = WeightedMean(state)
     accumulator.add(_state(0.0, 0.0), num_examples=1)
-    assert torch.allclose(restored.aggregate(state, accumulator)["w"], strategy.aggregate(state, accumulator)["w"])
+    assert torch.allclose(restored.aggregate_fit(state, accumulator)["w"], strategy.aggregate_fit(state, accumulator)["w"])
 
 
 def test_fedprox_aggregates_like_fedavg_and_only_sends_mu() -> None:
     global_state = _state(1.0, -1.0)
-    accumulator = DeltaAccumulator(global_state)
+    accumulator = WeightedMean(global_state)
     accumulator.add(_state(0.3, 0.7), num_examples=7)
     accumulator.add(_state(-0.1, 0.2), num_examples=3)
-    fedavg = FedAvg(SETTINGS).aggregate(global_state, accumulator)
-    fedprox = FedProx(SETTINGS).aggregate(global_state, accumulator)
+    fedavg = FedAvg(SETTINGS).aggregate_fit(global_state, accumulator)
+    fedprox = FedProx(SETTINGS).aggregate_fit(global_state, accumulator)
     assert all(torch.equal(fedavg[name], fedprox[name]) for name in fedavg)
-    assert FedProx(SETTINGS).fit_settings().proximal_mu == 0.1
-    assert FedAvg(SETTINGS).fit_settings().proximal_mu == 0.0
+    assert FedProx(SETTINGS).configure_fit(1).proximal_mu == 0.1
+    assert FedAvg(SETTINGS).configure_fit(1).proximal_mu == 0.0
     assert SETTINGS.proximal_mu == 0.1  # the caller's settings are not mutated
 
 
 def test_accumulator_refuses_bad_input() -> None:
-    accumulator = DeltaAccumulator(_state(0.0, 0.0))
+    accumulator = WeightedMean(_state(0.0, 0.0))
     with pytest.raises(ValueError, match="positive"):
         accumulator.add(_state(1.0, 1.0), num_examples=0)
     with pytest.raises(ValueError, match="do not match"):
         accumulator.add({"w": torch.zeros(2)}, num_examples=1)
     with pytest.raises(ValueError, match="no update"):
-        accumulator.weighted_mean()
+        accumulator.result()
     with pytest.raises(ValueError, match="unknown strategy"):
         build_strategy("scaffold", SETTINGS)
 
