@@ -33,7 +33,7 @@ from fedvru.server.store import (
     StateStore,
     TaskRecord,
 )
-from fedvru.server.strategy import Aggregator, ClientFitSettings, EvaluationResult, Strategy
+from fedvru.server.strategy import AggregationError, Aggregator, ClientFitSettings, EvaluationResult, Strategy
 from fedvru.server.telemetry import ServerTelemetry
 from fedvru.server.validation import (
     check_evaluation_values,
@@ -538,7 +538,12 @@ class FederationService:
             return
         assert phase.accumulator is not None
         strategy_before = self._strategy.state_dict()
-        new_state = self._strategy.aggregate_fit(self._global_state, phase.accumulator)
+        try:
+            new_state = self._strategy.aggregate_fit(self._global_state, phase.accumulator)
+        except AggregationError as error:
+            self._strategy.load_state_dict(strategy_before)
+            self._fail_attempt(record, f"{self._strategy.name} cannot aggregate {accepted} updates: {error}")
+            return
         broken = first_non_finite(new_state)
         if broken is not None:  # every update was finite and bounded, so only extreme settings get here
             self._strategy.load_state_dict(strategy_before)

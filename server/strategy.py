@@ -61,6 +61,10 @@ def sum_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
+class AggregationError(ValueError):
+    """A round's updates cannot be aggregated by the rule (e.g. too few for Krum); the attempt fails."""
+
+
 class Aggregator(ABC):
     """Streams one round's client deltas into the round's aggregate delta.
 
