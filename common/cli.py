@@ -1,4 +1,9 @@
-"""The ``fedvru`` command: one sub-command per role, each defined next to the code it runs."""
+"""The ``fedvru`` command: one sub-command per role, each defined next to the code it runs.
+
+An operator's mistake - a setting, an input file, a busy port - is raised on purpose as one of
+``OPERATOR_ERRORS`` (``ConfigError`` is a ``ValueError``) and reported here as one line, worded
+like argparse's own errors, with exit status 2. Any other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +25,17 @@ COMMANDS = {
     "perceive": "fedvru.perception.cli",
     "fleet": "fedvru.client.fleet",
 }
+OPERATOR_ERRORS = (ValueError, FileNotFoundError)
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+log = logging.getLogger("fedvru.cli")
+
+
+class _LogFormatter(logging.Formatter):
+    """Log lines carry time, level and logger; the operator error stands alone, as argparse prints its own."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return record.getMessage() if record.name == log.name else super().format(record)
 
 
 def add_config_file_argument(parser: argparse.ArgumentParser) -> None:
@@ -45,14 +61,16 @@ def _terminate(signum: int, frame: object) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    handler = logging.StreamHandler()
+    handler.setFormatter(_LogFormatter(LOG_FORMAT))
+    logging.basicConfig(level=args.log_level, handlers=[handler])
     signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.handler(args))
     except KeyboardInterrupt:
         return 130
-    except (ValueError, FileNotFoundError) as error:
-        logging.getLogger("fedvru").error("%s", error)
+    except OPERATOR_ERRORS as error:
+        log.error("fedvru %s: error: %s", args.command, " ".join(str(error).split()))
         return 2
 
 

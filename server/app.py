@@ -3,26 +3,41 @@
 Security is decided here, from the settings: TLS (optionally mutual) on the listening port and
 the vehicle authenticator handed to the transport. ``ServerConfig`` already refused a server
 without TLS or without vehicle authentication unless ``insecure`` was set explicitly.
+
+Start-up checks everything the settings name before it creates anything: it reads the
+credentials and tokens, builds the model and binds both ports, and only then opens (or creates)
+the state folder. What the operator got wrong - an unreadable file, impossible hyper-parameters,
+a port in use, an old state folder - is raised as a ``ConfigError`` naming the setting, which
+``fedvru`` prints as one line.
 """
 
 from __future__ import annotations
 
+import asyncio
+import errno
 import logging
+import socket
 import threading
 import time
-from concurrent import futures
+from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
+from wsgiref.simple_server import WSGIServer
 
 import grpc
 import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from prometheus_client import start_http_server
 
+from fedvru.common.config import ConfigError
 from fedvru.common.models import build_model
 from fedvru.proto import federation_pb2_grpc
 from fedvru.server.auth import TokenRegistry, VehicleAuthenticator
 from fedvru.server.config import ServerConfig
+from fedvru.server.driver import RoundDriver
 from fedvru.server.service import FederationService
 from fedvru.server.store import StateStore
 from fedvru.server.strategy import ClientFitSettings, build_strategy
@@ -47,14 +62,30 @@ def fit_settings(config: ServerConfig) -> ClientFitSettings:
     )
 
 
-def create_service(config: ServerConfig, telemetry: ServerTelemetry) -> FederationService:
-    """Open (or create) the run in ``config.state_dir`` and build the service on it."""
-    store = StateStore(config.state_dir)
+def initial_model_state(config: ServerConfig) -> dict[str, torch.Tensor]:
+    """Version 0 of the run's model, seeded so that a run is reproducible."""
     torch.manual_seed(config.seed)
-    initial = build_model(config.model, config.model_hparams)
-    store.initialize(config.model, config.model_hparams_json, {k: v.detach() for k, v in initial.state_dict().items()})
+    try:
+        model = build_model(config.model, config.model_hparams)
+    except (ValueError, RuntimeError) as error:  # torch refuses impossible sizes with either
+        raise ConfigError(f"model {config.model!r} with model_hparams_json {config.model_hparams_json}: {error}") from None
+    return {k: v.detach() for k, v in model.state_dict().items()}
+
+
+def create_service(
+    config: ServerConfig, telemetry: ServerTelemetry, initial_state: dict[str, torch.Tensor]
+) -> FederationService:
+    """Open (or create) the run in ``config.state_dir`` and build the service on it."""
+    try:
+        store = StateStore(config.state_dir)
+    except RuntimeError as error:  # a folder of another schema version; the message says what to do
+        raise ConfigError(str(error)) from None
+    except OSError as error:
+        raise ConfigError(f"cannot create the state folder (state_dir) {config.state_dir}: {error.strerror}") from None
+    store.initialize(config.model, config.model_hparams_json, initial_state)
     strategy = build_strategy(
-        config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum, config.eval_every
+        config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum, config.eval_every,
+        trim_fraction=config.trim_fraction, krum_byzantine=config.krum_byzantine, krum_select=config.krum_select,
     )
     return FederationService(config, store, strategy, telemetry)
 
@@ -63,9 +94,9 @@ def _read_pem(path: Path, what: str) -> bytes:
     try:
         data = path.read_bytes()
     except OSError as error:
-        raise FileNotFoundError(f"cannot read the {what} {path}: {error.strerror}") from None
+        raise ConfigError(f"cannot read the {what} {path}: {error.strerror}") from None
     if b"-----BEGIN " not in data:
-        raise ValueError(f"the {what} {path} is not PEM")
+        raise ConfigError(f"the {what} {path} is not PEM")
     return data
 
 
@@ -86,7 +117,10 @@ def vehicle_authenticator(config: ServerConfig) -> VehicleAuthenticator | None:
     """None admits anybody: only a server started with ``insecure`` and neither tokens nor mutual TLS."""
     if not config.authenticates_vehicles:
         return None
-    tokens = TokenRegistry(config.tokens_file) if config.tokens_file is not None else None
+    try:
+        tokens = TokenRegistry(config.tokens_file) if config.tokens_file is not None else None
+    except OSError as error:
+        raise ConfigError(f"cannot read the vehicle tokens file (tokens_file) {config.tokens_file}: {error.strerror}") from None
     return VehicleAuthenticator(tokens, certificates=config.tls_client_ca_file is not None)
 
 
@@ -96,8 +130,28 @@ def _security_summary(config: ServerConfig) -> str:
     return f"{transport}, vehicles authenticated by {' and '.join(methods) or 'nothing (insecure)'}"
 
 
+def _bind_error(what: str, way_out: str, error: OSError) -> ConfigError:
+    """The operating system's refusal of an address, as one line naming the setting."""
+    if error.errno == errno.EADDRINUSE:
+        return ConfigError(f"{what} is in use (is another fedvru server already running?): {way_out}")
+    return ConfigError(f"cannot listen on {what}: {error.strerror or error}")
+
+
+def _check_free(address: str) -> None:
+    """Bind what ``address`` resolves to and let go, as gRPC will: gRPC's own refusal does not say why."""
+    host, _, port = address.rpartition(":")
+    try:
+        for family, _, _, _, sockaddr in socket.getaddrinfo(
+            host.strip("[]"), int(port), type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        ):
+            socket.create_server(sockaddr, family=family).close()
+    except OSError as error:
+        raise _bind_error(f"listen_address {address!r}", "stop it or choose another port", error) from None
+
+
 def _listen(grpc_server: grpc.Server, address: str, credentials: grpc.ServerCredentials | None) -> int:
-    """Add the listening port; gRPC reports a key that does not fit its certificate only here, and vaguely."""
+    """Bind the listening port (gRPC binds here, not at start); a key that does not fit its certificate shows here too."""
+    _check_free(address)
     try:
         if credentials is None:
             port = grpc_server.add_insecure_port(address)
@@ -105,10 +159,86 @@ def _listen(grpc_server: grpc.Server, address: str, credentials: grpc.ServerCred
             port = grpc_server.add_secure_port(address, credentials)
     except RuntimeError as error:
         hint = " (with TLS: is tls_key_file the key of tls_cert_file?)" if credentials is not None else ""
-        raise OSError(f"cannot listen on {address}: {error}{hint}") from None
+        raise ConfigError(f"cannot listen on listen_address {address!r}: {error}{hint}") from None
     if port == 0:
-        raise OSError(f"cannot listen on {address}")
+        raise ConfigError(f"cannot listen on listen_address {address!r}")
     return port
+
+
+T = TypeVar("T")
+
+
+class EventLoopThread:
+    """An asyncio loop on a thread of its own, for the gRPC server: ``start_server`` stays a plain call."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="fedvru-grpc", daemon=True)
+        self._thread.start()
+
+    def run(self, coroutine: Awaitable[T]) -> T:
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result()  # type: ignore[arg-type]
+
+    def call(self, function: Callable[[], T]) -> T:
+        """Call ``function`` on the loop's thread (gRPC's aio objects belong to their loop)."""
+
+        async def call() -> T:
+            return function()
+
+        return self.run(call())
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join()
+        self.loop.close()
+
+
+async def _release(grpc_server: grpc.aio.Server) -> None:
+    """Free the port of a server that never served: gRPC lets a bound port go only when a started server stops."""
+    await grpc_server.start()
+    await grpc_server.stop(None)
+
+
+async def _new_grpc_server(config: ServerConfig) -> grpc.aio.Server:
+    return grpc.aio.server(
+        interceptors=[MalformedRequestInterceptor()],
+        options=[
+            ("grpc.max_receive_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.max_chunk_bytes)),
+            ("grpc.max_send_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.chunk_bytes)),
+            # one server per port: a second one must fail to start, not share the vehicles' connections
+            ("grpc.so_reuseport", 0),
+        ],
+    )
+
+
+async def _serve_grpc(
+    grpc_server: grpc.aio.Server, servicer: FederationServicer, health_servicer: health.aio.HealthServicer
+) -> None:
+    federation_pb2_grpc.add_FederationServicer_to_server(servicer, grpc_server)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
+    await grpc_server.start()
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+
+def _serve_metrics(config: ServerConfig, telemetry: ServerTelemetry) -> WSGIServer | None:
+    """The Prometheus endpoint, or None where ``metrics_port`` is 0."""
+    if not config.metrics_port:
+        return None
+    try:
+        metrics_http, _ = start_http_server(config.metrics_port, addr=config.metrics_address, registry=telemetry.registry)
+    except OSError as error:
+        raise _bind_error(
+            f"metrics_port {config.metrics_port} on metrics_address {config.metrics_address!r}",
+            "stop it, choose another metrics_port, or set metrics_port to 0 to turn the endpoint off",
+            error,
+        ) from None
+    return metrics_http
+
+
+def _close_metrics(metrics_http: WSGIServer) -> None:
+    metrics_http.shutdown()
+    metrics_http.server_close()
 
 
 @dataclass
@@ -118,64 +248,70 @@ class RunningServer:
     config: ServerConfig
     service: FederationService
     telemetry: ServerTelemetry
-    grpc_server: grpc.Server
+    grpc_server: grpc.aio.Server
     port: int
     metrics_port: int
     stop_event: threading.Event
     driver: threading.Thread
-    _metrics_http: object | None
+    _metrics_http: WSGIServer | None
+    _runtime: EventLoopThread
+    _blocking_pool: ThreadPoolExecutor
+    _stopped: bool = False
 
     def wait_finished(self, timeout_s: float | None = None) -> bool:
         self.driver.join(timeout_s)
         return not self.driver.is_alive()
 
     def stop(self, grace_s: float = 1.0) -> None:
+        """Stop serving (idempotent); the state stays in ``state_dir``."""
+        if self._stopped:
+            return
+        self._stopped = True
         self.stop_event.set()
         self.service.wake_all()
         self.driver.join()
-        self.grpc_server.stop(grace_s).wait()
+        self._runtime.run(self.grpc_server.stop(grace_s))
+        self._runtime.close()
+        self._blocking_pool.shutdown()
         if self._metrics_http is not None:
-            self._metrics_http.shutdown()  # type: ignore[attr-defined]
+            _close_metrics(self._metrics_http)
 
 
 def start_server(config: ServerConfig) -> RunningServer:
+    """Start serving; a setting that does not work here raises ConfigError before the state folder is touched."""
     credentials = server_credentials(config)
     authenticator = vehicle_authenticator(config)
     if credentials is None or authenticator is None:
         log.warning("insecure server (explicitly allowed): %s", _security_summary(config))
+    initial_state = initial_model_state(config)
     telemetry = ServerTelemetry()
-    service = create_service(config, telemetry)
-    grpc_server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=config.grpc_workers, thread_name_prefix="fedvru-rpc"),
-        interceptors=[MalformedRequestInterceptor()],
-        options=[
-            ("grpc.max_receive_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.max_chunk_bytes)),
-            ("grpc.max_send_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.chunk_bytes)),
-        ],
-    )
-    federation_pb2_grpc.add_FederationServicer_to_server(
-        FederationServicer(service, telemetry, authenticator), grpc_server
-    )
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
-    port = _listen(grpc_server, config.listen_address, credentials)
-    grpc_server.start()
-    for name in ("", SERVICE_NAME):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    metrics_http = None
-    metrics_port = 0
-    if config.metrics_port:
-        metrics_http, _ = start_http_server(config.metrics_port, addr=config.metrics_address, registry=telemetry.registry)
-        metrics_port = metrics_http.server_port
+    runtime = EventLoopThread()
+    with ExitStack() as undo:  # a failure below frees the ports again
+        undo.callback(runtime.close)
+        grpc_server = runtime.run(_new_grpc_server(config))
+        port = runtime.call(lambda: _listen(grpc_server, config.listen_address, credentials))
+        undo.callback(lambda: runtime.run(_release(grpc_server)))
+        metrics_http = _serve_metrics(config, telemetry)
+        if metrics_http is not None:
+            undo.callback(_close_metrics, metrics_http)
+        service = create_service(config, telemetry, initial_state)
+        undo.pop_all()
+    round_driver = RoundDriver(service)  # resumes an open round before anything is served
+    blocking_pool = ThreadPoolExecutor(max_workers=config.grpc_workers, thread_name_prefix="fedvru-rpc")
+    servicer = FederationServicer(service, telemetry, authenticator, blocking_pool)
+    runtime.run(_serve_grpc(grpc_server, servicer, health.aio.HealthServicer()))
+    metrics_port = metrics_http.server_port if metrics_http is not None else 0
     stop_event = threading.Event()
-    driver = threading.Thread(target=service.run, args=(stop_event,), name="fedvru-rounds", daemon=True)
+    driver = threading.Thread(target=round_driver.run, args=(stop_event,), name="fedvru-rounds", daemon=True)
     driver.start()
     log.info(
         "serving %s on port %d (%s; metrics on %s), state in %s, %d/%s rounds done",
         SERVICE_NAME, port, _security_summary(config), metrics_port or "-", config.state_dir, service.completed_rounds,
         config.num_rounds or "inf",
     )
-    return RunningServer(config, service, telemetry, grpc_server, port, metrics_port, stop_event, driver, metrics_http)
+    return RunningServer(
+        config, service, telemetry, grpc_server, port, metrics_port, stop_event, driver, metrics_http, runtime, blocking_pool
+    )
 
 
 def serve(config: ServerConfig) -> int:

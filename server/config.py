@@ -24,8 +24,17 @@ class ServerConfig:
     seed: int = setting(0, "seed of client sampling and of the initial model")
     model: str = setting("lstm-ed", "registry name of the trajectory model")
     model_hparams_json: str = setting("{}", "model hyper-parameters as a JSON object")
-    strategy: Literal["fedavg", "fedprox"] = setting("fedprox", "aggregation strategy")
+    strategy: Literal["fedavg", "fedprox", "median", "trimmed-mean", "krum"] = setting("fedprox", "aggregation strategy")
     proximal_mu: float = setting(0.01, "FedProx proximal coefficient mu sent to clients (fedprox only)")
+    trim_fraction: float = setting(
+        0.1,
+        "trimmed-mean: fraction beta in [0, 0.5) of a round's K updates dropped at each end of every coordinate "
+        "(ceil(beta*K) values, at most down to the median)",
+    )
+    krum_byzantine: int = setting(
+        1, "krum: number f of hostile updates a round is assumed to hold; a round needs >= max(2f+3, f+m) updates"
+    )
+    krum_select: int = setting(1, "krum: number m of best-scored updates averaged (Multi-Krum); 1 is Krum")
     server_learning_rate: float = setting(1.0, "step size applied to the averaged delta")
     server_momentum: float = setting(0.0, "server momentum on the averaged delta (FedAvgM); 0 disables")
     local_epochs: int = setting(1, "local epochs per fit task")
@@ -67,7 +76,7 @@ class ServerConfig:
         "after a restart, the open round stays open at least this long so vehicles can deliver finished work "
         "(default: the reconnect window of vehicles with default retry settings)",
     )
-    grpc_workers: int = setting(64, "gRPC worker threads (each waiting pull holds one)")
+    grpc_workers: int = setting(8, "threads for requests' blocking work (disk writes, decoding updates); a waiting vehicle holds none")
     tls_cert_file: Path | None = setting(None, "server certificate chain (PEM); with tls_key_file it turns on TLS")
     tls_key_file: Path | None = setting(None, "private key (PEM) of tls_cert_file")
     tls_client_ca_file: Path | None = setting(
@@ -90,6 +99,9 @@ class ServerConfig:
         require(self.min_available_timeout_s > 0, "min_available_timeout_s must be > 0")
         require(self.eval_every >= 0, "eval_every must be >= 0")
         require(self.proximal_mu >= 0, "proximal_mu must be >= 0")
+        require(0.0 <= self.trim_fraction < 0.5, "trim_fraction must be in [0, 0.5)")
+        require(self.krum_byzantine >= 0, "krum_byzantine must be >= 0")
+        require(self.krum_select >= 1, "krum_select must be >= 1")
         require(self.server_learning_rate > 0, "server_learning_rate must be > 0")
         require(0.0 <= self.server_momentum < 1.0, "server_momentum must be in [0, 1)")
         require(self.local_epochs >= 1 and self.batch_size >= 1, "local_epochs and batch_size must be >= 1")

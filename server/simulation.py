@@ -50,6 +50,9 @@ class SimulationPlan:
     seed: int
     strategy: str
     proximal_mu: float
+    trim_fraction: float
+    krum_byzantine: int
+    krum_select: int
     fraction_fit: float
     round_timeout_s: float
     local_epochs: int
@@ -72,8 +75,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("fedvru-sim"), help="output folder (default: fedvru-sim)")
     parser.add_argument("--data", type=Path, default=None, help="folder of ETH/UCY-format files instead of synthetic crowds")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, sampling and model (default: 0)")
-    parser.add_argument("--strategy", choices=["fedavg", "fedprox"], default="fedprox", help="default: fedprox")
+    parser.add_argument(
+        "--strategy", choices=["fedavg", "fedprox", "median", "trimmed-mean", "krum"], default="fedprox", help="default: fedprox"
+    )
     parser.add_argument("--proximal-mu", type=float, default=0.01, help="FedProx mu (default: 0.01)")
+    parser.add_argument(
+        "--trim-fraction", type=float, default=0.1, help="trimmed-mean: fraction trimmed at each end (default: 0.1)"
+    )
+    parser.add_argument("--krum-byzantine", type=int, default=1, help="krum: hostile updates assumed per round (default: 1)")
+    parser.add_argument("--krum-select", type=int, default=1, help="krum: best updates averaged, 1 = Krum (default: 1)")
     parser.add_argument("--fraction-fit", type=float, default=1.0, help="fraction of vehicles sampled per round (default: 1)")
     parser.add_argument("--round-timeout-s", type=float, default=30.0, help="round deadline in seconds (default: 30)")
     parser.add_argument("--local-epochs", type=int, default=1, help="local epochs per round (default: 1)")
@@ -138,6 +148,9 @@ def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: D
         "seed": plan.seed,
         "strategy": plan.strategy,
         "proximal_mu": plan.proximal_mu,
+        "trim_fraction": plan.trim_fraction,
+        "krum_byzantine": plan.krum_byzantine,
+        "krum_select": plan.krum_select,
         "fraction_fit": plan.fraction_fit,
         "min_available_clients": plan.clients,
         "min_fit_clients": 1,
@@ -256,6 +269,9 @@ def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
         seed=args.seed,
         strategy=args.strategy,
         proximal_mu=args.proximal_mu,
+        trim_fraction=args.trim_fraction,
+        krum_byzantine=args.krum_byzantine,
+        krum_select=args.krum_select,
         fraction_fit=args.fraction_fit,
         round_timeout_s=args.round_timeout_s,
         local_epochs=args.local_epochs,

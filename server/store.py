@@ -467,6 +467,13 @@ class StateStore:
         )
         return snapshot, payload
 
+    def update_round_stats(self, record: RoundRecord) -> None:
+        """Rewrite a round's stats (timings known only after its commit)."""
+        with self._transaction() as db:
+            db.execute(
+                "UPDATE rounds SET stats=? WHERE round=? AND attempt=?", (json.dumps(record.stats), record.round, record.attempt)
+            )
+
     def close_round(self, record: RoundRecord, phase: str) -> None:
         """Close a round with no new model: a failed fit attempt or a finished evaluation."""
         with self._transaction() as db:

@@ -205,6 +205,7 @@ class FedProx(FedAvg):
 
 
 STRATEGIES: dict[str, type[Strategy]] = {FedAvg.name: FedAvg, FedProx.name: FedProx}
+"""The weighted-mean rules; the robust ones are ``fedvru.server.robust.ROBUST_RULES`` (that module builds on this one)."""
 
 
 def build_strategy(
@@ -213,7 +214,17 @@ def build_strategy(
     server_learning_rate: float = 1.0,
     server_momentum: float = 0.0,
     eval_every: int = 1,
+    *,
+    trim_fraction: float = 0.1,
+    krum_byzantine: int = 1,
+    krum_select: int = 1,
 ) -> Strategy:
+    """The named rule; the keyword settings are those of the robust rules, as ServerConfig documents them."""
+    from fedvru.server.robust import ROBUST_RULES, RobustSettings  # imported here: robust.py imports this module
+
+    if name in ROBUST_RULES:
+        robust = RobustSettings(trim_fraction, krum_byzantine, krum_select)
+        return ROBUST_RULES[name](settings, server_learning_rate, server_momentum, eval_every, robust=robust)
     if name not in STRATEGIES:
-        raise ValueError(f"unknown strategy {name!r}; choose one of {', '.join(STRATEGIES)}")
+        raise ValueError(f"unknown strategy {name!r}; choose one of {', '.join([*STRATEGIES, *ROBUST_RULES])}")
     return STRATEGIES[name](settings, server_learning_rate, server_momentum, eval_every)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 ROUND_DURATION_BUCKETS_S = (0.1, 0.25, 0.5, 1, 2.5, 5, 10, 20, 30, 60, 120, 300, 600)
+PHASE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05) + ROUND_DURATION_BUCKETS_S
 
 
 class ServerTelemetry:
@@ -27,6 +28,13 @@ class ServerTelemetry:
         self.update_seconds = Histogram(
             "fedvru_update_processing_seconds", "Decode, validate, journal and accumulate one accepted update",
             buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5), registry=r,
+        )
+        self.round_phase_seconds = Histogram(
+            "fedvru_round_phase_seconds",
+            "When each step of a fit phase happened, in seconds after it opened "
+            "(dispatch, first_result, last_result, close, aggregate, commit, publish)",
+            ["phase"], buckets=PHASE_BUCKETS_S,
+            registry=r,
         )
         self.close_seconds = Histogram(
             "fedvru_round_close_seconds", "Aggregate and commit a fit phase, or close an evaluation",

@@ -1,8 +1,14 @@
-"""gRPC transport: unpack requests, call the federation service, map refusals to status codes.
+"""gRPC transport (grpc.aio): unpack requests, call the federation service, map refusals to status codes.
 
-Nothing here decides anything about rounds or models. A request whose bytes do not parse is
-not left to gRPC's generic INTERNAL error: the deserializers are wrapped so that the handler
-answers INVALID_ARGUMENT naming the message type, and counts it.
+Nothing here decides anything about rounds or models. Handlers are coroutines on one event
+loop, so a vehicle waiting for a task holds no thread: its pull subscribes a wake-up that only a
+task for that vehicle (or the end of the federation) fires. Work that blocks — disk writes,
+decoding an update — runs on a bounded thread pool (``grpc_workers``); everything else (pulls,
+heartbeats, downloads) is answered on the loop.
+
+A request whose bytes do not parse is not left to gRPC's generic INTERNAL error: the
+deserializers are wrapped so that the handler answers INVALID_ARGUMENT naming the message type,
+and counts it.
 
 Every Federation call is authenticated first (before its bytes are looked at): the handler
 wrappers hand the ``authorization`` metadata and the verified client certificate's common name
@@ -14,9 +20,12 @@ identity to the method, and the health service, a servicer of its own, stays ope
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import functools
 import logging
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import AsyncIterable, AsyncIterator, Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any, NoReturn, TypeVar
 
@@ -27,7 +36,7 @@ from fedvru.common.codec import ENCODING_BY_NAME, split_bytes
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.auth import ANYBODY, Caller, VehicleAuthenticator
 from fedvru.server.errors import ErrorKind, RequestRejected
-from fedvru.server.service import EvaluationReport, FederationService
+from fedvru.server.service import EvaluationReport, FederationService, PullResult
 from fedvru.server.store import ClientRecord
 from fedvru.server.strategy import ClientFitSettings
 from fedvru.server.telemetry import ServerTelemetry
@@ -81,11 +90,11 @@ def _tolerant(deserializer: Callable[[bytes], Any] | None) -> Callable[[bytes], 
     return deserialize
 
 
-class MalformedRequestInterceptor(grpc.ServerInterceptor):
+class MalformedRequestInterceptor(grpc.aio.ServerInterceptor):
     """Let handlers see unparsable requests as ``MalformedRequest`` instead of failing inside gRPC."""
 
-    def intercept_service(self, continuation: Callable, handler_call_details: grpc.HandlerCallDetails) -> Any:
-        handler = continuation(handler_call_details)
+    async def intercept_service(self, continuation: Callable, handler_call_details: grpc.HandlerCallDetails) -> Any:
+        handler = await continuation(handler_call_details)
         if handler is None:
             return None
         return handler._replace(request_deserializer=_tolerant(handler.request_deserializer))
@@ -99,17 +108,18 @@ def _check_parsed(request: Any) -> None:
 
 
 F = TypeVar("F", bound=Callable[..., Any])
+R = TypeVar("R")
 
 
 def _rpc(method: F) -> F:
     """Authenticate, call ``method(self, request, context, caller)``, map RequestRejected to a counted status."""
 
     @functools.wraps(method)
-    def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Any:
+    async def handler(self: FederationServicer, request: Any, context: grpc.aio.ServicerContext) -> Any:
         try:
-            return method(self, request, context, self._admit(request, context))
+            return await method(self, request, context, self._admit(request, context))
         except RequestRejected as error:
-            self._refuse(method.__name__, error, context)
+            await self._refuse(method.__name__, error, context)
 
     return handler  # type: ignore[return-value]
 
@@ -118,17 +128,18 @@ def _streaming_rpc(method: F) -> F:
     """``_rpc`` for handlers that yield their responses."""
 
     @functools.wraps(method)
-    def handler(self: FederationServicer, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+    async def handler(self: FederationServicer, request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
         try:
-            yield from method(self, request, context, self._admit(request, context))
+            async for response in method(self, request, context, self._admit(request, context)):
+                yield response
         except RequestRejected as error:
-            self._refuse(method.__name__, error, context)
+            await self._refuse(method.__name__, error, context)
 
     return handler  # type: ignore[return-value]
 
 
-def assemble_upload(
-    chunks: Iterable[federation_pb2.UpdateChunk | MalformedRequest],
+async def assemble_upload(
+    chunks: AsyncIterable[federation_pb2.UpdateChunk | MalformedRequest],
     *,
     caller: Caller,
     max_chunk_bytes: int,
@@ -138,8 +149,8 @@ def assemble_upload(
 
     Also returns the client id the caller may upload as, checked on the header before any data is read.
     """
-    iterator = iter(chunks)
-    first = next(iterator, None)
+    iterator = aiter(chunks)
+    first = await anext(iterator, None)
     if first is None:
         raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "empty_upload", "upload stream had no chunk")
     _check_parsed(first)
@@ -159,7 +170,7 @@ def assemble_upload(
         )
     parts: list[bytes] = []
     received = 0
-    for chunk in iterator:
+    async for chunk in iterator:
         _check_parsed(chunk)
         if chunk.WhichOneof("payload") != "data":
             raise RequestRejected(ErrorKind.INVALID_ARGUMENT, "repeated_header", "only the first upload chunk may be a header")
@@ -199,68 +210,77 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
     """The ``fedvru.v1.Federation`` service on top of a FederationService."""
 
     def __init__(
-        self, service: FederationService, telemetry: ServerTelemetry, authenticator: VehicleAuthenticator | None
+        self,
+        service: FederationService,
+        telemetry: ServerTelemetry,
+        authenticator: VehicleAuthenticator | None,
+        blocking_pool: Executor,
     ) -> None:
         """``authenticator`` None admits anybody as any client (a server started with ``insecure``)."""
         self._service = service
         self._telemetry = telemetry
         self._authenticator = authenticator
+        self._blocking_pool = blocking_pool
 
-    def _admit(self, request: Any, context: grpc.ServicerContext) -> Caller:
+    async def _blocking(self, function: Callable[..., R], *args: Any) -> R:
+        """Run disk- or CPU-bound service work off the event loop."""
+        return await asyncio.get_running_loop().run_in_executor(self._blocking_pool, function, *args)
+
+    def _admit(self, request: Any, context: grpc.aio.ServicerContext) -> Caller:
         """Who is calling; raises RequestRejected for bad credentials, then for unparsable request bytes."""
         caller = self._authenticate(context)
         _check_parsed(request)
         return caller
 
-    def _authenticate(self, context: grpc.ServicerContext) -> Caller:
+    def _authenticate(self, context: grpc.aio.ServicerContext) -> Caller:
         if self._authenticator is None:
             return ANYBODY
         authorization = next((value for key, value in context.invocation_metadata() if key == AUTHORIZATION_METADATA), None)
         names = context.auth_context().get(COMMON_NAME_PROPERTY, [])
         return self._authenticator.authenticate(authorization, names[0].decode() if names else None)
 
-    def _refuse(self, method_name: str, error: RequestRejected, context: grpc.ServicerContext) -> NoReturn:
+    async def _refuse(self, method_name: str, error: RequestRejected, context: grpc.aio.ServicerContext) -> NoReturn:
         self._telemetry.requests_rejected.labels(method=method_name, reason=error.reason).inc()
         if error.kind in LOGGED_KINDS:
             log.info("refused %s from %s: %s", method_name, context.peer(), error.message)
         context.set_trailing_metadata(((REASON_METADATA, error.reason),))
-        context.abort(STATUS_OF_KIND[error.kind], error.message)
+        await context.abort(STATUS_OF_KIND[error.kind], error.message)
 
     @_rpc
-    def Register(
-        self, request: federation_pb2.RegisterRequest, context: grpc.ServicerContext, caller: Caller
+    async def Register(
+        self, request: federation_pb2.RegisterRequest, context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.RegisterResponse:
-        client_id = self._service.register(
-            ClientRecord(
-                client_id=caller.client_id(request.client_id, registering=True),
-                num_train_examples=request.num_train_examples,
-                num_test_examples=request.num_test_examples,
-                domain=request.domain,
-                encodings=tuple(request.supported_encodings),
-            )
+        record = ClientRecord(
+            client_id=caller.client_id(request.client_id, registering=True),
+            num_train_examples=request.num_train_examples,
+            num_test_examples=request.num_test_examples,
+            domain=request.domain,
+            encodings=tuple(request.supported_encodings),
         )
+        client_id = await self._blocking(self._service.register, record)
         interval_ms = int(self._service.config.heartbeat_interval_s * 1000)
         return federation_pb2.RegisterResponse(client_id=client_id, heartbeat_interval_ms=interval_ms)
 
     @_rpc
-    def Heartbeat(
-        self, request: federation_pb2.HeartbeatRequest, context: grpc.ServicerContext, caller: Caller
+    async def Heartbeat(
+        self, request: federation_pb2.HeartbeatRequest, context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.HeartbeatResponse:
         self._service.heartbeat(caller.client_id(request.client_id))
         return federation_pb2.HeartbeatResponse()
 
     @_rpc
-    def Leave(
-        self, request: federation_pb2.LeaveRequest, context: grpc.ServicerContext, caller: Caller
+    async def Leave(
+        self, request: federation_pb2.LeaveRequest, context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.LeaveResponse:
-        self._service.leave(caller.client_id(request.client_id))
+        await self._blocking(self._service.leave, caller.client_id(request.client_id))
         return federation_pb2.LeaveResponse()
 
     @_rpc
-    def PullTask(
-        self, request: federation_pb2.PullTaskRequest, context: grpc.ServicerContext, caller: Caller
+    async def PullTask(
+        self, request: federation_pb2.PullTaskRequest, context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.PullTaskResponse:
-        result = self._service.pull_task(caller.client_id(request.client_id), request.max_wait_ms / 1000.0, context.is_active)
+        client_id = caller.client_id(request.client_id)
+        result = self._service.poll_task(client_id) or await self._wait_for_task(client_id, request.max_wait_ms / 1000.0)
         response = federation_pb2.PullTaskResponse(
             retry_after_ms=int(result.retry_after_s * 1000), federation_finished=result.finished
         )
@@ -279,10 +299,26 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
             )
         return response
 
+    async def _wait_for_task(self, client_id: str, max_wait_s: float) -> PullResult:
+        """Hold the pull (no thread) until this client's task appears or the wait is over."""
+        loop = asyncio.get_running_loop()
+        woken = asyncio.Event()
+        unsubscribe = self._service.subscribe(client_id, lambda: loop.call_soon_threadsafe(woken.set))
+        try:
+            result = self._service.poll_task(client_id)  # a task published just before the subscription
+            if result is None:
+                wait_s = max(0.0, min(max_wait_s, self._service.config.max_long_poll_s))
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(woken.wait(), wait_s)
+                result = self._service.poll_task(client_id)
+        finally:
+            unsubscribe()
+        return result or self._service.no_task()
+
     @_streaming_rpc
-    def DownloadModel(
-        self, request: federation_pb2.DownloadModelRequest, context: grpc.ServicerContext, caller: Caller
-    ) -> Iterator[federation_pb2.ModelChunk]:
+    async def DownloadModel(
+        self, request: federation_pb2.DownloadModelRequest, context: grpc.aio.ServicerContext, caller: Caller
+    ) -> AsyncIterator[federation_pb2.ModelChunk]:
         payload = self._service.model_payload(caller.client_id(request.client_id), request.version)
         offset = 0
         for part in split_bytes(payload, self._service.config.chunk_bytes):
@@ -290,10 +326,10 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
             offset += len(part)
 
     @_rpc
-    def UploadUpdate(
-        self, request_iterator: Iterator[federation_pb2.UpdateChunk], context: grpc.ServicerContext, caller: Caller
+    async def UploadUpdate(
+        self, request_iterator: AsyncIterable[federation_pb2.UpdateChunk], context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.UploadResponse:
-        client_id, header, payload = assemble_upload(
+        client_id, header, payload = await assemble_upload(
             request_iterator,
             caller=caller,
             max_chunk_bytes=self._service.config.max_chunk_bytes,
@@ -301,22 +337,21 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
         )
         # A stream can stay open for minutes: a vehicle revoked meanwhile must not get its upload in.
         self._authenticate(context)
-        self._service.submit_update(client_id, header.task_id, payload)
+        await self._blocking(self._service.submit_update, client_id, header.task_id, payload)
         return federation_pb2.UploadResponse(accepted=True, detail=f"task {header.task_id} accepted")
 
     @_rpc
-    def ReportEvaluation(
-        self, request: federation_pb2.EvaluationReport, context: grpc.ServicerContext, caller: Caller
+    async def ReportEvaluation(
+        self, request: federation_pb2.EvaluationReport, context: grpc.aio.ServicerContext, caller: Caller
     ) -> federation_pb2.EvaluationAck:
-        self._service.report_evaluation(
-            EvaluationReport(
-                client_id=caller.client_id(request.client_id),
-                task_id=request.task_id,
-                round=request.round,
-                num_examples=request.num_examples,
-                ade_m=request.ade_m,
-                fde_m=request.fde_m,
-                loss=request.loss,
-            )
+        report = EvaluationReport(
+            client_id=caller.client_id(request.client_id),
+            task_id=request.task_id,
+            round=request.round,
+            num_examples=request.num_examples,
+            ade_m=request.ade_m,
+            fde_m=request.fde_m,
+            loss=request.loss,
         )
+        await self._blocking(self._service.report_evaluation, report)
         return federation_pb2.EvaluationAck()

@@ -57,7 +57,7 @@ def durable_state(server: RunningServer) -> DurableState:
         for path in sorted((state_dir / folder).glob("*"))
     }
     service = server.service
-    return DurableState(service.model_version, service._global_sha256, rows, files)
+    return DurableState(service.model_version, service.model.sha256, rows, files)
 
 
 def expect_refusal(call, code: grpc.StatusCode, text: str) -> grpc.RpcError:
@@ -168,7 +168,7 @@ def test_an_aggregate_that_overflows_is_not_committed_and_the_round_is_retried(m
     assert (retry.round, retry.model_version) == (1, 0) and retry.task_id != task.task_id
     assert metric(server, "fedvru_aggregates_refused_total") == 1
     assert metric(server, "fedvru_rounds_failed_total") == 1
-    assert (server.service.model_version, server.service._global_sha256) == (before.model_version, before.model_sha256)
+    assert (server.service.model_version, server.service.model.sha256) == (before.model_version, before.model_sha256)
     step = {n: torch.full_like(t, 0.25) for n, t in base.items()}
     assert client.upload_delta(retry, step, num_examples=10).accepted
     deadline = time.monotonic() + 20
@@ -289,7 +289,7 @@ def test_registered_example_counts_are_capped_by_the_server(make_server, raw_cli
                                grpc.StatusCode.INVALID_ARGUMENT, "max_examples_per_client")
         assert reason_of(error) == "bad_example_count"
     assert durable_state(server) == before
-    assert server.service._clients[client.client_id].num_train_examples == 10  # the earlier registration stands
+    assert server.service.registry.get(client.client_id).num_train_examples == 10  # the earlier registration stands
     assert ServerConfig(insecure=True).max_examples_per_client < 2**40  # the default caps too
 
 
@@ -382,7 +382,7 @@ def test_an_upload_opened_before_a_revocation_is_refused_after_it(make_server, r
     assert isinstance(outcome[0], grpc.RpcError), outcome
     assert outcome[0].code() == grpc.StatusCode.UNAUTHENTICATED and "revoked" in outcome[0].details()
     assert metric(server, "fedvru_updates_accepted_total") == 0
-    assert not server.service._store.is_accepted(task.task_id)
+    assert not server.service.store.is_accepted(task.task_id)
 
 
 # -- 9. resume grace --------------------------------------------------------------------------
