@@ -96,6 +96,7 @@ class TokenRegistry:
         self._lock = threading.Lock()
         self._version = self._file_version()
         self._entries = parse_tokens_file(path.read_text(), str(path))
+        self._index: tuple[tuple[VehicleEntry, ...], dict[bytes, VehicleEntry], dict[str, VehicleEntry]] = ((), {}, {})
         log.info("vehicle tokens file %s: %d vehicle(s), %d revoked", path, len(self._entries),
                  sum(e.revoked for e in self._entries))
 
@@ -116,17 +117,28 @@ class TokenRegistry:
                 log.error("keeping the previous vehicle tokens: %s", error)
             return self._entries
 
+    def _indexes(self) -> tuple[dict[bytes, VehicleEntry], dict[str, VehicleEntry]]:
+        """The current entries by token hash and by vehicle, rebuilt once per reload (one swap: no torn view)."""
+        entries = self.entries()
+        indexed, by_digest, by_vehicle = self._index
+        if indexed is not entries:
+            by_digest = {entry.token_sha256: entry for entry in entries}
+            by_vehicle = {entry.vehicle_id: entry for entry in entries}
+            self._index = (entries, by_digest, by_vehicle)
+        return by_digest, by_vehicle
+
     def by_token(self, token: str) -> VehicleEntry | None:
-        """The entry whose hash matches; every entry is compared in constant time, so timing tells nothing."""
+        """The entry whose hash matches, in O(1) whatever the fleet's size.
+
+        The lookup is by the SHA-256 of the presented token: an attacker who cannot invert the
+        hash learns nothing from how long a miss takes; a hit is confirmed in constant time.
+        """
         digest = hashlib.sha256(token.encode()).digest()
-        found = None
-        for entry in self.entries():
-            if hmac.compare_digest(digest, entry.token_sha256):
-                found = entry
-        return found
+        entry = self._indexes()[0].get(digest)
+        return entry if entry is not None and hmac.compare_digest(digest, entry.token_sha256) else None
 
     def by_vehicle(self, vehicle_id: str) -> VehicleEntry | None:
-        return next((e for e in self.entries() if e.vehicle_id == vehicle_id), None)
+        return self._indexes()[1].get(vehicle_id)
 
 
 class VehicleAuthenticator:
