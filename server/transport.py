@@ -32,13 +32,13 @@ from typing import Any, NoReturn, TypeVar
 import grpc
 from google.protobuf.message import DecodeError
 
-from fedvru.common.codec import ENCODING_BY_NAME, split_bytes
-from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
+from fedvru.common.codec import split_bytes
+from fedvru.proto import federation_pb2, federation_pb2_grpc
 from fedvru.server.auth import ANYBODY, Caller, VehicleAuthenticator
 from fedvru.server.errors import ErrorKind, RequestRejected
+from fedvru.server.messages import pull_response
 from fedvru.server.service import EvaluationReport, FederationService, PullResult
 from fedvru.server.store import ClientRecord
-from fedvru.server.strategy import ClientFitSettings
 from fedvru.server.telemetry import ServerTelemetry
 
 log = logging.getLogger(__name__)
@@ -60,11 +60,6 @@ AUTHORIZATION_METADATA = "authorization"
 REASON_METADATA = "fedvru-reason"
 COMMON_NAME_PROPERTY = "x509_common_name"
 
-UPDATE_KIND_OF_NAME = {
-    "delta": tensor_pb2.UPDATE_KIND_DELTA,
-    "full": tensor_pb2.UPDATE_KIND_FULL,
-}
-TASK_KIND_OF_NAME = {"fit": federation_pb2.TASK_KIND_FIT, "evaluate": federation_pb2.TASK_KIND_EVALUATE}
 
 
 @dataclass(frozen=True)
@@ -194,18 +189,6 @@ async def assemble_upload(
     return client_id, header, b"".join(parts)
 
 
-def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundConfig:
-    return federation_pb2.RoundConfig(
-        proximal_mu=settings.proximal_mu,
-        local_epochs=settings.local_epochs,
-        batch_size=settings.batch_size,
-        learning_rate=settings.learning_rate,
-        update_encoding=ENCODING_BY_NAME[settings.update_encoding],
-        topk_fraction=settings.topk_fraction,
-        update_kind=UPDATE_KIND_OF_NAME[settings.update_kind],
-    )
-
-
 class FederationServicer(federation_pb2_grpc.FederationServicer):
     """The ``fedvru.v1.Federation`` service on top of a FederationService."""
 
@@ -281,23 +264,7 @@ class FederationServicer(federation_pb2_grpc.FederationServicer):
     ) -> federation_pb2.PullTaskResponse:
         client_id = caller.client_id(request.client_id)
         result = self._service.poll_task(client_id) or await self._wait_for_task(client_id, request.max_wait_ms / 1000.0)
-        response = federation_pb2.PullTaskResponse(
-            retry_after_ms=int(result.retry_after_s * 1000), federation_finished=result.finished
-        )
-        if result.offer is not None:
-            offer = result.offer
-            response.task.CopyFrom(
-                federation_pb2.Task(
-                    task_id=offer.task.task_id,
-                    kind=TASK_KIND_OF_NAME[offer.task.kind],
-                    round=offer.task.round,
-                    model_version=offer.task.model_version,
-                    model_sha256=offer.model_sha256,
-                    config=round_config_message(offer.settings),
-                    deadline_in_ms=int(offer.deadline_in_s * 1000),
-                )
-            )
-        return response
+        return pull_response(result)
 
     async def _wait_for_task(self, client_id: str, max_wait_s: float) -> PullResult:
         """Hold the pull (no thread) until this client's task appears or the wait is over."""
