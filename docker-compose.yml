@@ -5,7 +5,12 @@
 #   server       FedProx aggregation over gRPC (TLS), state on a named volume, metrics on :9100
 #   vehicle-0..4 five vehicles, one synthetic domain each, different CPU limits and dropout
 #   vehicle      extra vehicles for `--profile scale up --scale vehicle=N` (slots taken automatically)
-#   prometheus, grafana   scrape the server; the dashboard is on http://localhost:3000
+#   prometheus   scrapes the server (http://localhost:9090); built here (deploy/prometheus/Dockerfile)
+#   grafana      the dashboard on http://localhost:3000, with `--profile grafana up`
+#
+# Only grafana needs an image registry (Docker Hub): everything `docker compose up` starts is
+# built from this repository on FEDVRU_BASE_IMAGE, so with the local base image and wheel folder
+# of deploy/ci-docker.sh it runs without one (README.md, "Without registry access").
 #
 # Knobs (environment or an .env file): FEDVRU_NUM_ROUNDS, FEDVRU_ROUND_TIMEOUT_S,
 # FEDVRU_MIN_AVAILABLE_CLIENTS, FEDVRU_MODEL_HPARAMS_JSON; FEDVRU_DATASET=ethucy with
@@ -14,7 +19,8 @@
 # FEDVRU_PROMETHEUS_HOST_PORT, FEDVRU_GRAFANA_HOST_PORT; FEDVRU_PUBLIC_NAME (name of this host
 # in the server certificate, for vehicles outside compose). Build: FEDVRU_BASE_IMAGE,
 # FEDVRU_WHEELS_DIR, FEDVRU_OFFLINE, FEDVRU_CA_DIR, PIP_INDEX_URL, PIP_EXTRA_INDEX_URL (see
-# deploy/Dockerfile).
+# deploy/Dockerfile); FEDVRU_PROMETHEUS_IMAGE=prom/prometheus:v2.53.0 builds Prometheus from the
+# official image instead of Debian's package (see deploy/prometheus/Dockerfile).
 
 x-fedvru: &fedvru
   image: fedvru:${FEDVRU_TAG:-dev}
@@ -170,7 +176,12 @@ services:
     profiles: ["scale"]
 
   prometheus:
-    image: prom/prometheus:v2.53.0
+    image: fedvru-prometheus:${FEDVRU_TAG:-dev}
+    build:
+      context: deploy/prometheus
+      args:
+        - BASE_IMAGE=${FEDVRU_BASE_IMAGE:-python:3.11-slim-bookworm}
+        - PROMETHEUS_IMAGE=${FEDVRU_PROMETHEUS_IMAGE:-}
     command:
       - --config.file=/etc/prometheus/prometheus.yml
       - --storage.tsdb.path=/prometheus
@@ -182,8 +193,10 @@ services:
     depends_on:
       - server
 
+  # Pulled from Docker Hub (Grafana has no Debian package), hence not started by a plain `up`.
   grafana:
     image: grafana/grafana:11.1.0
+    profiles: ["grafana"]
     environment:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer

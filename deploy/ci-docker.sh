@@ -74,3 +74,4 @@ if [[ ! -f "$stamp" || pyproject.toml -nt "$stamp" ]]; then
     touch "$stamp"
 fi
 echo "docker ready: engine $(docker version --format '{{.Server.Version}}'), base image $base_image, wheels in $wheels_dir"
+echo "offline compose: FEDVRU_BASE_IMAGE=$base_image FEDVRU_WHEELS_DIR=$wheels_dir FEDVRU_OFFLINE=1 docker compose up"

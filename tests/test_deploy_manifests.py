@@ -1,7 +1,8 @@
 """Deployment files agree with each other and with the code: compose, Kubernetes, Prometheus, Grafana.
 
 No Docker engine is needed. Settings in the manifests are fed to the real ``ServerConfig`` and
-``ClientConfig``; every metric the dashboard and the alerts name is checked against what an
+``ClientConfig``; what a plain ``docker compose up`` starts is built from this repository, and
+whatever needs an image registry is behind a profile the README names; every metric the dashboard and the alerts name is checked against what an
 in-process server really exports; the image's health probe and the compose slot script run for
 real; Debian's Prometheus, when installed, scrapes a server with the project's scrape config.
 """
@@ -38,6 +39,7 @@ pytestmark = pytest.mark.timeout(120)
 
 DEPLOY = REPO_ROOT / "deploy"
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
+README = REPO_ROOT / "README.md"
 K8S = DEPLOY / "k8s"
 PROMETHEUS_DIR = DEPLOY / "prometheus"
 GRAFANA = DEPLOY / "grafana"
@@ -46,6 +48,7 @@ VEHICLES = [f"vehicle-{index}" for index in range(5)]
 SLOT_SCRIPT_VARIABLES = {"FEDVRU_SLOT_FIRST", "FEDVRU_FLEET_DIR", "FEDVRU_VEHICLE_PKI_DIR"}
 INTERPOLATION = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
 METRIC_NAME = re.compile(r"\bfedvru_[a-z0-9_]+\b")
+BUILD_ARGUMENT = re.compile(r"\$\{?(\w+)")
 GRPC_PORT, METRICS_PORT = 50051, 9100
 
 
@@ -116,6 +119,42 @@ def test_compose_services_volumes_and_health(compose: dict[str, Any]) -> None:
     assert "profiles" in services["vehicle"] and "profiles" not in services["vehicle-0"]
 
 
+def build_arguments(service: dict[str, Any]) -> dict[str, str]:
+    return dict(argument.split("=", 1) for argument in service["build"]["args"])
+
+
+def assert_builds_on_its_arguments_alone(dockerfile: Path, arguments: dict[str, str]) -> None:
+    """Every FROM names an earlier stage or build arguments that compose passes, never an image of its own."""
+    stages: set[str] = set()
+    for line in dockerfile.read_text().splitlines():
+        words = line.split()
+        if not words or words[0].upper() != "FROM":
+            continue
+        base = words[1]
+        assert base in stages or base.startswith("${"), f"{dockerfile}: {line}"
+        assert set(BUILD_ARGUMENT.findall(base)) <= arguments.keys(), f"{dockerfile}: {line}"
+        if len(words) == 4 and words[2].upper() == "AS":
+            stages.add(words[3])
+
+
+def test_a_plain_up_pulls_nothing_and_the_readme_names_what_needs_a_registry(compose: dict[str, Any]) -> None:
+    """Offline, ``docker compose up`` works once the base image is local; the rest waits behind a named profile."""
+    deployment = README.read_text().split("\n## Deployment", 1)[1].split("\n## ", 1)[0]
+    services = compose["services"]
+    for name, service in services.items():
+        if "build" not in service:
+            assert "profiles" in service, f"a plain up pulls {name} from a registry"
+            (profile,) = service["profiles"]
+            assert f"--profile {profile}" in deployment and name in deployment.lower(), name
+        elif "profiles" not in service:
+            context = REPO_ROOT / service["build"]["context"]
+            dockerfile = context / service["build"].get("dockerfile", "Dockerfile")
+            assert_builds_on_its_arguments_alone(dockerfile, build_arguments(service))
+    assert "grafana" in services and "build" not in services["grafana"]
+    # one local base image serves every build
+    assert build_arguments(services["prometheus"])["BASE_IMAGE"] == build_arguments(services["server"])["BASE_IMAGE"]
+
+
 def test_compose_settings_are_accepted_by_the_real_configs(compose: dict[str, Any]) -> None:
     services = compose["services"]
     server_env = settings_environment(services["server"]["environment"])
@@ -154,7 +193,7 @@ def test_compose_file_is_valid_for_compose(command: list[str]) -> None:
     version = subprocess.run([*command, "version"], capture_output=True, text=True)
     if version.returncode != 0:
         pytest.skip(f"{' '.join(command)} is not available: {(version.stderr.strip().splitlines() or [''])[0][:200]}")
-    for profile in ([], ["--profile", "scale"]):
+    for profile in ([], ["--profile", "scale"], ["--profile", "grafana"]):
         result = subprocess.run(
             [*command, "-f", str(COMPOSE_FILE), *profile, "config", "--quiet"], capture_output=True, text=True, cwd=REPO_ROOT
         )

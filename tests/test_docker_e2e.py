@@ -3,11 +3,13 @@
 deploy/ci-docker.sh first makes the machine ready - it starts a Docker engine if none runs
 (installing docker.io where needed), builds the base image locally with debootstrap (no
 registry is reachable here) and collects the wheels, so that the image builds without network.
-The test then builds the image from this tree, starts the compose server with vehicles 0-2 (TLS
-and vehicle tokens, as compose always runs) and checks rounds and participants on the server's
-published metrics port. Afterwards ``fedvru fleet up`` adds a vehicle container and ``fedvru
-fleet chaos`` kills and restarts vehicles while the rounds go on. Where no engine can run, the
-tests skip with the reason.
+The test then builds the images from this tree and runs a plain ``up`` - every default service,
+so none of them may need an image registry - less vehicles 3 and 4, which drop tasks: the server
+and vehicles 0-2 (TLS and vehicle tokens, as compose always runs) and the Prometheus built here.
+It checks rounds and participants on the server's published metrics port and through
+Prometheus' query API.
+Afterwards ``fedvru fleet up`` adds a vehicle container and ``fedvru fleet chaos`` kills and
+restarts vehicles while the rounds go on. Where no engine can run, the tests skip with the reason.
 
 The server runs with ``num_rounds=0`` (until stopped): a server that finishes exits at once,
 taking its metrics endpoint along, so a finished run could not be read there.
@@ -15,6 +17,7 @@ taking its metrics endpoint along, so a finished run could not be read there.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -22,9 +25,11 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
@@ -34,10 +39,12 @@ from conftest import REPO_ROOT
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 VEHICLES = ("vehicle-0", "vehicle-1", "vehicle-2")
+DROPPING_VEHICLES = ("vehicle-3", "vehicle-4")  # the compose vehicles that drop tasks, left out
 ROUNDS = 3
 SETUP_TIMEOUT_S = 1800
 BUILD_TIMEOUT_S = 1200
 ROUNDS_TIMEOUT_S = 600
+SCRAPE_TIMEOUT_S = 60  # a few of deploy/prometheus/prometheus.yml's 5 s scrape intervals
 NO_ENGINE_EXIT_CODE = 3  # deploy/ci-docker.sh: no Docker engine can run here
 
 
@@ -47,6 +54,7 @@ class Federation:
     compose: list[str]
     environment: dict[str, str]
     metrics_port: int
+    prometheus_port: int
 
     def run(self, *args: str, timeout_s: float = 300, check: bool = True) -> subprocess.CompletedProcess[str]:
         result = subprocess.run(
@@ -115,11 +123,17 @@ def federation(docker_ready: list[str]) -> Iterator[Federation]:
         "FEDVRU_GRPC_BIND": "127.0.0.1",
         "FEDVRU_GRPC_HOST_PORT": str(free_port()),
         "FEDVRU_METRICS_HOST_PORT": str(free_port()),
+        "FEDVRU_PROMETHEUS_HOST_PORT": str(free_port()),
     }
-    federation = Federation(project, docker_ready, environment, int(environment["FEDVRU_METRICS_HOST_PORT"]))
+    federation = Federation(
+        project, docker_ready, environment, int(environment["FEDVRU_METRICS_HOST_PORT"]),
+        int(environment["FEDVRU_PROMETHEUS_HOST_PORT"]),
+    )
     try:
-        federation.run("build", "server", timeout_s=BUILD_TIMEOUT_S)
-        federation.run("up", "-d", "server", *VEHICLES, timeout_s=600)
+        federation.run("build", "server", "prometheus", timeout_s=BUILD_TIMEOUT_S)
+        # no services named: a pull of anything a plain `up` starts would fail here, where no registry answers
+        left_out = [flag for name in DROPPING_VEHICLES for flag in ("--scale", f"{name}=0")]
+        federation.run("up", "-d", *left_out, timeout_s=600)
         yield federation
     finally:
         subprocess.run(
@@ -178,6 +192,31 @@ def test_compose_federation_trains_with_all_three_vehicles_over_tls(federation: 
     assert health.stdout.strip() == "healthy", health.stdout + health.stderr
     token = federation.run("exec", "-T", "server", "cat", "/var/lib/fedvru/pki/vehicles/vehicle-0/token").stdout.strip()
     assert len(token) > 20 and token not in federation.logs()
+
+
+def prometheus_query(port: int, promql: str) -> list[dict[str, Any]]:
+    url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": promql})
+    return json.loads(urllib.request.urlopen(url, timeout=5).read())["data"]["result"]
+
+
+def test_prometheus_built_here_scrapes_the_server_and_loads_the_alerts(federation: Federation) -> None:
+    deadline = time.monotonic() + SCRAPE_TIMEOUT_S
+    rounds: list[dict[str, Any]] = []
+    while time.monotonic() < deadline and not rounds:
+        try:
+            rounds = prometheus_query(federation.prometheus_port, f"fedvru_rounds_completed_total >= {ROUNDS}")
+        except OSError:  # not answering yet
+            pass
+        time.sleep(1)
+    assert rounds, federation.logs("prometheus")[-3000:]
+    (sample,) = rounds
+    assert sample["metric"]["job"] == "fedvru-server" and sample["metric"]["federation"] == "compose"
+    (up,) = prometheus_query(federation.prometheus_port, 'up{job="fedvru-server"}')
+    assert up["value"][1] == "1"
+    url = f"http://127.0.0.1:{federation.prometheus_port}/api/v1/rules"
+    groups = json.loads(urllib.request.urlopen(url, timeout=5).read())["data"]["groups"]
+    rules = [rule for group in groups for rule in group["rules"]]
+    assert rules and all(rule["health"] != "err" for rule in rules)
 
 
 def test_fleet_adds_a_vehicle_and_chaos_kills_and_restarts_vehicles(federation: Federation) -> None:
