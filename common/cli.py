@@ -15,15 +15,29 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-# sub-command -> module defining ``add_arguments(parser)`` and ``run(args) -> int``
+# sub-command -> module defining ``add_arguments(parser)`` and ``run(args) -> int``, and the
+# first line of that module's docstring (a test keeps them equal). Only the command being run
+# is imported: torch, gRPC and OpenCV cost seconds, and ``fedvru --help`` needs none of them.
 COMMANDS = {
-    "server": "fedvru.server.cli",
-    "client": "fedvru.client.cli",
-    "simulate": "fedvru.server.simulation",
-    "benchmark": "fedvru.server.trajectory_benchmark",
-    "track": "fedvru.perception.mot",
-    "perceive": "fedvru.perception.cli",
-    "fleet": "fedvru.client.fleet",
+    "server": ("fedvru.server.cli", "Run the aggregation server (FedAvg / FedProx rounds over gRPC)."),
+    "client": ("fedvru.client.cli", "Run a vehicle client that trains on its own data and sends only model updates."),
+    "simulate": (
+        "fedvru.server.simulation",
+        "Simulate a fleet on this machine: one server and N vehicle processes over real gRPC on loopback.",
+    ),
+    "benchmark": (
+        "fedvru.server.trajectory_benchmark",
+        "Benchmark forecasters on ETH/UCY leave-one-scene-out: centralized vs local vs FedAvg vs FedProx.",
+    ),
+    "track": ("fedvru.perception.mot", "Track MOTChallenge detections with SORT and write MOTChallenge tracks."),
+    "perceive": (
+        "fedvru.perception.cli",
+        "Detect, track and turn into trajectories what a camera saw (video, camera, images, det.txt, or emulated).",
+    ),
+    "fleet": (
+        "fedvru.client.fleet",
+        "Fleet drills on a Docker engine: start vehicle containers against a running server, kill and restart them.",
+    ),
 }
 OPERATOR_ERRORS = (ValueError, FileNotFoundError)
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -42,17 +56,23 @@ def add_config_file_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="TOML file of settings (lowest precedence after defaults)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; only ``command``'s module is imported (and its options known)."""
     parser = argparse.ArgumentParser(prog="fedvru", description="Federated trajectory prediction for vehicle fleets.")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging level")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module_name in COMMANDS.items():
-        module = importlib.import_module(module_name)
-        summary = (module.__doc__ or "").strip().splitlines()[0]
+    for name, (module_name, summary) in COMMANDS.items():
         sub = commands.add_parser(name, help=summary, description=summary)
-        module.add_arguments(sub)
-        sub.set_defaults(handler=module.run)
+        if name == command:
+            module = importlib.import_module(module_name)
+            module.add_arguments(sub)
+            sub.set_defaults(handler=module.run)
     return parser
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command named on the command line: its first word that is one (top-level options take no command names)."""
+    return next((word for word in argv if word in COMMANDS), None)
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -60,7 +80,8 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(_command_of(words)).parse_args(words)
     handler = logging.StreamHandler()
     handler.setFormatter(_LogFormatter(LOG_FORMAT))
     logging.basicConfig(level=args.log_level, handlers=[handler])

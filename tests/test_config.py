@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from fedvru.client.config import ClientConfig
-from fedvru.common.cli import build_parser
+from fedvru.common.cli import COMMANDS, build_parser
 from fedvru.common.config import ConfigError, add_config_arguments, load_config, read_config_file
 from fedvru.server.config import ServerConfig
 
@@ -78,3 +81,21 @@ def test_readme_documents_every_setting() -> None:
     for config_class in (ServerConfig, ClientConfig):
         for name in config_class.__dataclass_fields__:
             assert f"| `{name}` |" in readme, f"README lacks setting {name}"
+
+
+def test_top_level_help_imports_no_command_module() -> None:
+    """``fedvru --help`` must not pay for torch, gRPC or OpenCV: only the command being run is imported."""
+    probe = (
+        "import sys; from fedvru.common.cli import COMMANDS, build_parser; build_parser().format_help(); "
+        "heavy = sorted(m for m in ('torch', 'grpc', 'cv2', 'fedvru.server.app') if m in sys.modules); print(heavy)"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, check=True)
+    assert result.stdout.strip() == "[]"
+
+
+def test_each_command_summary_is_its_module_docstring() -> None:
+    for name, (module_name, summary) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        assert (module.__doc__ or "").strip().splitlines()[0] == summary, name
+        (commands,) = [action for action in build_parser(name)._actions if isinstance(action, argparse._SubParsersAction)]
+        assert commands.choices[name].get_default("handler") is module.run

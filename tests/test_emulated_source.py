@@ -201,12 +201,12 @@ def test_bad_emulation_inputs_are_clear_errors(tmp_path: Path, caplog: pytest.Lo
 @pytest.mark.parametrize("perceive", [True, False])
 def test_simulate_perceive_shards_reaches_every_vehicle(tmp_path: Path, perceive: bool) -> None:
     argv = ["simulate", "--clients", "2", "--out", str(tmp_path / "sim")] + (["--perceive-shards"] if perceive else [])
-    plan = plan_from_args(build_parser().parse_args(argv))
+    plan = plan_from_args(build_parser("simulate").parse_args(argv))
     pki = generate_dev_pki(tmp_path / "pki", vehicle_ids(plan.clients))
     for index in range(plan.clients):
         command = client_command(plan, index, "127.0.0.1:50051", pki)
         assert command[1:3] == ["-m", "fedvru.client"]
-        config = config_from_args(ClientConfig, build_parser().parse_args(["client", *command[3:]]), "client")
+        config = config_from_args(ClientConfig, build_parser("client").parse_args(["client", *command[3:]]), "client")
         assert config.perceive_shard is perceive and config.shard_index == index
 
 

@@ -141,5 +141,5 @@ def test_chaos_plan_is_bounded() -> None:
 
 
 def test_fleet_is_a_fedvru_command() -> None:
-    args = build_parser().parse_args(["fleet", "chaos", "--rate", "3", "--duration-s", "10", "--include-server"])
+    args = build_parser("fleet").parse_args(["fleet", "chaos", "--rate", "3", "--duration-s", "10", "--include-server"])
     assert (args.fleet_action, args.rate, args.duration_s, args.include_server) == ("chaos", 3.0, 10.0, True)

@@ -197,11 +197,11 @@ def test_settings_agree_between_config_build_strategy_and_simulate(tmp_path: Pat
     (strategy_flag,) = [action for action in simulate_parser._actions if action.dest == "strategy"]
     assert tuple(strategy_flag.choices) == STRATEGY_NAMES
     argv = ["simulate", "--out", str(tmp_path), "--strategy", "krum", "--trim-fraction", "0.2", "--krum-byzantine", "2"]
-    plan = plan_from_args(build_parser().parse_args([*argv, "--krum-select", "3"]))
+    plan = plan_from_args(build_parser("simulate").parse_args([*argv, "--krum-select", "3"]))
     pki = DevPki(tmp_path / "ca", tmp_path / "cert", tmp_path / "key", tmp_path / "tokens", ())
     command = server_command(plan, "127.0.0.1:50051", 0, pki)
     assert command[1:3] == ["-m", "fedvru.server"]
-    config = config_from_args(ServerConfig, build_parser().parse_args(["server", *command[3:]]), "server")
+    config = config_from_args(ServerConfig, build_parser("server").parse_args(["server", *command[3:]]), "server")
     assert (config.strategy, config.trim_fraction, config.krum_byzantine, config.krum_select) == ("krum", 0.2, 2, 3)
 
 
