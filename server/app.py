@@ -149,7 +149,7 @@ def _check_free(address: str) -> None:
         raise _bind_error(f"listen_address {address!r}", "stop it or choose another port", error) from None
 
 
-def _listen(grpc_server: grpc.Server, address: str, credentials: grpc.ServerCredentials | None) -> int:
+def _listen(grpc_server: grpc.aio.Server, address: str, credentials: grpc.ServerCredentials | None) -> int:
     """Bind the listening port (gRPC binds here, not at start); a key that does not fit its certificate shows here too."""
     _check_free(address)
     try:
@@ -295,8 +295,8 @@ def start_server(config: ServerConfig) -> RunningServer:
         if metrics_http is not None:
             undo.callback(_close_metrics, metrics_http)
         service = create_service(config, telemetry, initial_state)
+        round_driver = RoundDriver(service)  # resumes an open round before anything is served
         undo.pop_all()
-    round_driver = RoundDriver(service)  # resumes an open round before anything is served
     blocking_pool = ThreadPoolExecutor(max_workers=config.grpc_workers, thread_name_prefix="fedvru-rpc")
     servicer = FederationServicer(service, telemetry, authenticator, blocking_pool)
     runtime.run(_serve_grpc(grpc_server, servicer, health.aio.HealthServicer()))
