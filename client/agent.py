@@ -13,11 +13,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import grpc
 import torch
 
 from fedvru.client.config import ClientConfig
-from fedvru.client.connection import FederationConnection, ServerRefused, Stopped
+from fedvru.client.connection import FederationConnection, RefusalScope, ServerRefused, Stopped
 from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
@@ -29,10 +28,6 @@ from fedvru.proto import federation_pb2, tensor_pb2
 log = logging.getLogger(__name__)
 
 CLIENT_ID_FILE = "client_id"
-# Codes with which the server says an upload will never be taken; the work is dropped.
-FINAL_UPLOAD_CODES = frozenset(
-    {grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.ALREADY_EXISTS, grpc.StatusCode.NOT_FOUND}
-)
 
 
 @dataclass(frozen=True)
@@ -63,7 +58,11 @@ def decode_model_payload(payload: bytes, expected_version: int, expected_sha256:
 
 
 class VehicleAgent:
-    """Runs one vehicle's side of the federation until it finishes or ``stop`` is set."""
+    """Runs one vehicle's side of the federation until it finishes or ``stop`` is set.
+
+    The server's normal refusals (a round closed, a model version moved on, a late or duplicate
+    result) drop the task they are about; only a refusal of the vehicle itself ends ``run``.
+    """
 
     def __init__(
         self,
@@ -82,6 +81,10 @@ class VehicleAgent:
         self._test_windows: list[SceneWindow] = provider.test_windows()
         self._global: GlobalModel | None = None
         self._finished_tasks: set[str] = set()
+        self._heartbeat_interval_s = 0.0
+        self._heartbeats_stop = threading.Event()
+        # Set when a call was refused because the server does not know this client id.
+        self._forgotten = threading.Event()
         self.client_id = ""
         self.rounds_trained = 0
 
@@ -90,7 +93,7 @@ class VehicleAgent:
     def _id_path(self) -> Path:
         return self.config.state_dir / CLIENT_ID_FILE
 
-    def _register(self) -> None:
+    def register(self) -> None:
         stored = self._id_path().read_text().strip() if self._id_path().exists() else ""
         response = self._connection.register(
             federation_pb2.RegisterRequest(
@@ -109,33 +112,78 @@ class VehicleAgent:
         log.info("registered as %s with %s", self.client_id, self._connection.address)
 
     def _heartbeats(self) -> None:
-        while not self._stop.wait(self._heartbeat_interval_s):
-            self._connection.heartbeat(self.client_id)
+        """Beat until ``run`` ends; a refusal naming an unknown client id makes the main loop register again."""
+        while not self._heartbeats_stop.wait(self._heartbeat_interval_s):
+            try:
+                self._connection.heartbeat(self.client_id)
+            except ServerRefused as refusal:
+                log.debug("heartbeat refused: %s", refusal)
+                if refusal.scope is RefusalScope.CLIENT_ID:
+                    self._forgotten.set()
 
     # -- main loop ------------------------------------------------------------------
 
     def run(self) -> None:
+        """Take part until the federation finishes or ``stop`` is set.
+
+        Raises ServerRefused when the server refuses the vehicle itself or its registration.
+        The heartbeat thread is stopped and joined (after its beat in flight, if any) before this
+        returns, so no thread is inside a gRPC call when the caller closes the channel, and none
+        outlives the agent: a thread that dropped the agent's last reference while the interpreter
+        finalised freed its tensors there, and torch's deleter, taking the GIL, aborted the process
+        (exit 134).
+        """
+        heartbeats = threading.Thread(target=self._heartbeats, name="fedvru-heartbeat")
         try:
-            self._register()
-            threading.Thread(target=self._heartbeats, name="fedvru-heartbeat", daemon=True).start()
+            self.register()
+            heartbeats.start()
             while not self._stop.is_set():
-                try:
-                    response = self._connection.pull_task(self.client_id, self.config.long_poll_s)
-                except ServerRefused as refusal:
-                    if refusal.code != grpc.StatusCode.NOT_FOUND:
-                        raise
-                    log.warning("server does not know this vehicle (%s); registering again", refusal.details)
-                    self._register()
-                    continue
-                if response.federation_finished:
+                if self._forgotten.is_set():
+                    self._forgotten.clear()
+                    log.warning("the server does not know client id %s; registering again", self.client_id)
+                    self.register()
+                if self.take_part():
                     log.info("federation finished after %d rounds trained here", self.rounds_trained)
                     return
-                if response.HasField("task"):
-                    self._handle(response.task)
-                else:
-                    self._stop.wait(response.retry_after_ms / 1000.0)
         except Stopped:
             log.info("stopped")
+        finally:
+            self._heartbeats_stop.set()
+            if heartbeats.is_alive():
+                heartbeats.join()
+
+    def take_part(self) -> bool:
+        """Pull one task and do it; True once the federation has finished."""
+        task: federation_pb2.Task | None = None
+        try:
+            response = self._connection.pull_task(self.client_id, self.config.long_poll_s)
+            if response.federation_finished:
+                return True
+            if not response.HasField("task"):
+                self._stop.wait(response.retry_after_ms / 1000.0)
+                return False
+            task = response.task
+            self._handle(task)
+        except ServerRefused as refusal:
+            self._carry_on(refusal, task)
+        return False
+
+    def _carry_on(self, refusal: ServerRefused, task: federation_pb2.Task | None) -> None:
+        """Drop the task a refusal was about, and register again if the server forgot this client id.
+
+        A refusal of the vehicle itself (its credentials) is raised: no retry can help it.
+        """
+        if refusal.scope is RefusalScope.VEHICLE:
+            raise refusal
+        if task is not None:
+            self._finished_tasks.add(task.task_id)
+            log.warning("round %d: dropped task %s, refused by the server: %s", task.round, task.task_id, refusal)
+        elif refusal.scope is RefusalScope.TASK:
+            # a refused pull: pull again no sooner than the long poll would have ended, not in a tight loop
+            log.warning("the server refused a task pull: %s", refusal)
+            self._stop.wait(self.config.long_poll_s)
+        if refusal.scope is RefusalScope.CLIENT_ID:
+            self._forgotten.set()
 
     def _handle(self, task: federation_pb2.Task) -> None:
         received_at = time.monotonic()
@@ -199,18 +247,13 @@ class VehicleAgent:
                 "budget_exhausted": float(result.budget_exhausted),
             },
         )
-        try:
-            self._connection.upload_update(self.client_id, task.task_id, update.SerializeToString())
-            self.rounds_trained += 1
-            log.info(
-                "round %d: sent %d steps (%.2f epochs, loss %.4f%s)",
-                task.round, result.local_steps, result.epochs_completed, result.mean_loss,
-                ", partial" if result.budget_exhausted else "",
-            )
-        except ServerRefused as refusal:
-            if refusal.code not in FINAL_UPLOAD_CODES:
-                raise
-            log.warning("round %d: update not taken: %s", task.round, refusal.details)
+        self._connection.upload_update(self.client_id, task.task_id, update.SerializeToString())
+        self.rounds_trained += 1
+        log.info(
+            "round %d: sent %d steps (%.2f epochs, loss %.4f%s)",
+            task.round, result.local_steps, result.epochs_completed, result.mean_loss,
+            ", partial" if result.budget_exhausted else "",
+        )
         self._finished_tasks.add(task.task_id)
 
     def _evaluate(self, task: federation_pb2.Task, global_model: GlobalModel) -> None:
@@ -224,10 +267,5 @@ class VehicleAgent:
             fde_m=result.fde_m,
             loss=result.loss,
         )
-        try:
-            self._connection.report_evaluation(report)
-        except ServerRefused as refusal:
-            if refusal.code not in FINAL_UPLOAD_CODES:
-                raise
-            log.warning("round %d: evaluation not taken: %s", task.round, refusal.details)
+        self._connection.report_evaluation(report)
         self._finished_tasks.add(task.task_id)

@@ -70,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     # The first optimiser built in a process pays a one-off ~1 s import inside torch; pay it
     # now rather than inside the first round's time budget.
     torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+    provider = dataset_provider(config)
     stop = threading.Event()
     rng = random.Random()
     connection = FederationConnection(
@@ -80,14 +81,15 @@ def run(args: argparse.Namespace) -> int:
         chunk_bytes=config.chunk_bytes,
         security=security,
     )
-    agent = VehicleAgent(config, dataset_provider(config), connection, stop, rng)
     try:
-        agent.run()
+        VehicleAgent(config, provider, connection, stop, rng).run()
     except ServerRefused as refusal:
-        # e.g. UNAUTHENTICATED: a revoked vehicle or a wrong token; retrying would not help
-        log.error("the server refused this vehicle: %s", refusal)
+        # a revoked vehicle, a wrong token, a registration the server will never take: retrying would not help
+        log.error("the server at %s refused this vehicle: %s", config.server_address, refusal)
         return 2
     finally:
+        # run() has joined its heartbeat thread, so no call is in flight when the channel closes,
+        # and the channel closes before the interpreter finalises.
         stop.set()
         connection.close()
     return 0

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Literal
 
 from fedvru.common.config import require, setting
+from fedvru.common.retry_policy import DEFAULT_INITIAL_BACKOFF_S, DEFAULT_MAX_BACKOFF_S, DEFAULT_RPC_TIMEOUT_S
 from fedvru.perception.detection import DetectorKind
 from fedvru.perception.pipeline import SourceKind
 
@@ -59,9 +60,9 @@ class ClientConfig:
     time_budget_fraction: float = setting(0.8, "share of a round's remaining time spent training; the rest is for the upload")
     slowdown: float = setting(1.0, "simulate slower hardware: training takes this many times longer")
     dropout_probability: float = setting(0.0, "probability of silently dropping a fit task (a vehicle leaving coverage)")
-    initial_backoff_s: float = setting(0.5, "first retry delay after a network failure")
-    max_backoff_s: float = setting(20.0, "longest retry delay (exponential backoff with full jitter)")
-    rpc_timeout_s: float = setting(30.0, "deadline of one unary call or stream")
+    initial_backoff_s: float = setting(DEFAULT_INITIAL_BACKOFF_S, "first retry delay after a network failure")
+    max_backoff_s: float = setting(DEFAULT_MAX_BACKOFF_S, "longest retry delay (exponential backoff with full jitter)")
+    rpc_timeout_s: float = setting(DEFAULT_RPC_TIMEOUT_S, "deadline of one unary call or stream")
     chunk_bytes: int = setting(1 << 20, "bytes per upload chunk")
     tls_ca_file: Path | None = setting(None, "CA certificate (PEM) the server's certificate must chain to; turns on TLS")
     tls_server_name: str | None = setting(None, "name the server's certificate must carry, if not the host in server_address")

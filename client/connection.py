@@ -2,14 +2,17 @@
 
 Every call that fails for a network reason (server down, restarting, unreachable) is retried
 with exponential backoff and full jitter, so a fleet does not stampede a restarted server.
-Refusals (a status that says the request itself is wrong) are raised as ``ServerRefused``.
+Refusals (a status that says the request itself is wrong) are raised as ``ServerRefused``,
+classified once, here, by what they are about: the task, the client id or the vehicle.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 import random
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import TypeVar
 
@@ -17,6 +20,7 @@ import grpc
 
 from fedvru.client.security import ChannelSecurity
 from fedvru.common.codec import split_bytes
+from fedvru.common.retry_policy import grpc_reconnect_options
 from fedvru.proto import federation_pb2, federation_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -25,21 +29,64 @@ RETRYABLE_CODES = frozenset(
     {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED, grpc.StatusCode.ABORTED}
 )
 GRPC_MESSAGE_LIMIT_BYTES = 16 << 20
+# Trailing metadata in which the server names the reason of a refusal (server/transport.py).
+REASON_METADATA = "fedvru-reason"
+# While the server stays unreachable, warn at its first failure and then at most this often.
+UNREACHABLE_WARNING_INTERVAL_S = 30.0
 
 R = TypeVar("R")
 
 
-class ServerRefused(Exception):
-    """The server answered with a non-retryable status; ``code`` and ``details`` say why."""
+class RefusalScope(enum.Enum):
+    """What a refusal is about, which decides what the vehicle does next."""
 
-    def __init__(self, code: grpc.StatusCode, details: str) -> None:
-        super().__init__(f"{code.name}: {details}")
+    TASK = "task"  # the task, its round or its result is over or unacceptable: drop the task, pull the next
+    CLIENT_ID = "client_id"  # the server does not know this client id: register again
+    VEHICLE = "vehicle"  # the vehicle's own credentials or identity: no retry can help, it stops
+
+
+# Reasons naming the client id or the vehicle; every other reason is about a task. Every
+# UNAUTHENTICATED refusal (missing, unknown or revoked credentials) is about the vehicle, whatever its label.
+SCOPE_OF_REASON = {"unknown_client": RefusalScope.CLIENT_ID, "wrong_vehicle": RefusalScope.VEHICLE}
+# A server that sends no reason: NOT_FOUND may be an unknown client id or a task's model version;
+# registering again is harmless and covers both.
+SCOPE_OF_CODE = {grpc.StatusCode.PERMISSION_DENIED: RefusalScope.VEHICLE, grpc.StatusCode.NOT_FOUND: RefusalScope.CLIENT_ID}
+
+
+def refusal_scope(code: grpc.StatusCode, reason: str) -> RefusalScope:
+    """Classify a refusal by its reason label, or by its status code when the server sent none."""
+    if code is grpc.StatusCode.UNAUTHENTICATED:
+        return RefusalScope.VEHICLE
+    if reason:
+        return SCOPE_OF_REASON.get(reason, RefusalScope.TASK)
+    return SCOPE_OF_CODE.get(code, RefusalScope.TASK)
+
+
+class ServerRefused(Exception):
+    """The server answered with a non-retryable status.
+
+    ``code``, ``reason`` (the ``fedvru-reason`` label, "" if none came) and ``details`` say why;
+    ``scope`` says what the refusal is about.
+    """
+
+    def __init__(self, code: grpc.StatusCode, details: str, reason: str = "") -> None:
+        super().__init__(f"{code.name}{f' ({reason})' if reason else ''}: {details}")
         self.code = code
         self.details = details
+        self.reason = reason
+        self.scope = refusal_scope(code, reason)
 
 
 class Stopped(Exception):
     """The agent was asked to stop while waiting to retry."""
+
+
+def _raise_if_refused(error: grpc.RpcError) -> None:
+    """Raise ServerRefused unless ``error`` is a network failure worth retrying."""
+    code = error.code()
+    if code not in RETRYABLE_CODES:
+        reason = next((value for key, value in error.trailing_metadata() or () if key == REASON_METADATA), "")
+        raise ServerRefused(code, error.details() or "", reason) from None
 
 
 class Backoff:
@@ -72,11 +119,16 @@ class FederationConnection:
         stop: threading.Event,
         chunk_bytes: int,
         security: ChannelSecurity | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        """``security`` None is a plaintext channel, for servers explicitly started ``insecure`` on loopback."""
+        """``security`` None is a plaintext channel, for servers explicitly started ``insecure`` on loopback.
+
+        gRPC's own reconnect backoff is bounded by ``backoff``'s: its default grows to 120 s.
+        """
         options = [
             ("grpc.max_receive_message_length", GRPC_MESSAGE_LIMIT_BYTES),
             ("grpc.max_send_message_length", GRPC_MESSAGE_LIMIT_BYTES),
+            *grpc_reconnect_options(backoff.initial_s, backoff.max_s),
         ]
         if security is None:
             self._channel = grpc.insecure_channel(address, options=options)
@@ -87,6 +139,8 @@ class FederationConnection:
         self._backoff = backoff
         self._stop = stop
         self._chunk_bytes = chunk_bytes
+        self._clock = clock
+        self._next_unreachable_warning_s = 0.0
         self.address = address
 
     def close(self) -> None:
@@ -99,25 +153,42 @@ class FederationConnection:
             try:
                 result = call()
             except grpc.RpcError as error:
-                code = error.code()
-                if code not in RETRYABLE_CODES:
-                    raise ServerRefused(code, error.details() or "") from None
-                delay_s = self._backoff.next_delay_s()
-                log.info("%s failed (%s); retrying in %.1f s", what, code.name, delay_s)
-                if self._stop.wait(delay_s):
-                    raise Stopped() from None
+                _raise_if_refused(error)
+                self._wait_to_retry(what, error)
                 continue
-            self._backoff.reset()
+            if self._backoff.attempt:
+                log.info("reached the server at %s again after %d failed attempts", self.address, self._backoff.attempt)
+                self._backoff.reset()
             return result
+
+    def _wait_to_retry(self, what: str, error: grpc.RpcError) -> None:
+        """Sleep one backoff delay, saying so at WARNING on an outage's first failure and every ~30 s after."""
+        delay_s = self._backoff.next_delay_s()
+        now_s = self._clock()
+        level = logging.DEBUG
+        if self._backoff.attempt == 1 or now_s >= self._next_unreachable_warning_s:
+            level = logging.WARNING
+            self._next_unreachable_warning_s = now_s + UNREACHABLE_WARNING_INTERVAL_S
+        log.log(
+            level,
+            "cannot reach the server at %s for %s (%s: %s); attempt %d, retrying in %.1f s",
+            self.address, what, error.code().name, error.details(), self._backoff.attempt, delay_s,
+        )
+        if self._stop.wait(delay_s):
+            raise Stopped() from None
 
     def register(self, request: federation_pb2.RegisterRequest) -> federation_pb2.RegisterResponse:
         return self._with_retries("register", lambda: self._stub.Register(request, timeout=self._rpc_timeout_s))
 
     def heartbeat(self, client_id: str) -> None:
-        """One attempt only: a missed beat is harmless and the next one comes soon."""
+        """One attempt only: a missed beat is harmless and the next one comes soon.
+
+        A refusal is raised: it may say the server no longer knows this client id.
+        """
         try:
             self._stub.Heartbeat(federation_pb2.HeartbeatRequest(client_id=client_id), timeout=self._rpc_timeout_s)
         except grpc.RpcError as error:
+            _raise_if_refused(error)
             log.debug("heartbeat failed: %s", error.code().name)
 
     def leave(self, client_id: str) -> None:

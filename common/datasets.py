@@ -61,6 +61,21 @@ RowSplits = tuple[list[SceneRows], list[SceneRows]]  # the train scenes' rows, t
 WindowSplits = tuple[list[SceneWindow], list[SceneWindow]]  # the train windows, the test windows
 
 
+@dataclass(frozen=True)
+class GivenWindows:
+    """A provider over windows already cut (a benchmark's fold split, a test's fixture)."""
+
+    domain: str
+    train: tuple[SceneWindow, ...]
+    test: tuple[SceneWindow, ...]
+
+    def train_windows(self) -> list[SceneWindow]:
+        return list(self.train)
+
+    def test_windows(self) -> list[SceneWindow]:
+        return list(self.test)
+
+
 class SplitsOnceProvider(ABC):
     """A provider whose train and test windows come from one computation, run on first use."""
 

@@ -18,9 +18,10 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable
 
 from fedvru.server.selection import sample_clients
-from fedvru.server.service import KIND_EVALUATE, KIND_FIT, FederationService, OpenPhase, record_accepted
+from fedvru.server.service import KIND_EVALUATE, KIND_FIT, FederationService, ModelVersion, OpenPhase, record_accepted
 from fedvru.server.store import PHASE_DONE, PHASE_EVALUATE, PHASE_FAILED, PHASE_FIT, RoundRecord, TaskRecord
 from fedvru.server.strategy import AggregationError, EvaluationResult
 from fedvru.server.validation import decode_delta, first_non_finite, parse_update
@@ -37,8 +38,10 @@ class RoundDriver:
     restarted server must know its open tasks when the first vehicle reconnects.
     """
 
-    def __init__(self, service: FederationService) -> None:
+    def __init__(self, service: FederationService, on_commit: Callable[[int, ModelVersion], None] | None = None) -> None:
+        """``on_commit(round, model)`` is called (from the driver's thread) with every committed model."""
         self._service = service
+        self._on_commit = on_commit
         self._config = service.config
         self._store = service.store
         self._strategy = service.strategy
@@ -199,6 +202,8 @@ class RoundDriver:
             phase.mark("publish")
         self._observe_phases(record)
         self._store.update_round_stats(record)
+        if self._on_commit is not None:
+            self._on_commit(record.round, service.model)
         self._telemetry.rounds_completed.inc()
         if record.stats["train_loss"] is not None:
             self._telemetry.train_loss.set(record.stats["train_loss"])

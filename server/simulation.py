@@ -26,7 +26,11 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from tqdm import tqdm
 
+from fedvru.client.cli import dataset_provider
+from fedvru.client.config import ClientConfig
+from fedvru.server.config import ServerConfig
 from fedvru.server.devcerts import DevPki, generate_dev_pki, vehicle_ids
+from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.service import round_history
 from fedvru.server.store import StateStore
 
@@ -92,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dropout", type=float, default=0.0, help="probability a vehicle drops a task (default: 0)")
     parser.add_argument("--eval-every", type=int, default=1, help="federated evaluation every N rounds (default: 1)")
     parser.add_argument(
+        "--in-memory",
+        action="store_true",
+        help="run the vehicles as virtual vehicles in this process through the same round driver (no network): "
+        "for fleets of hundreds or thousands",
+    )
+    parser.add_argument("--workers", type=int, default=2, help="--in-memory: threads training vehicles (default: 2)")
+    parser.add_argument(
         "--perceive-shards",
         action="store_true",
         help="vehicles train on their shards run through emulated detections, SORT and trajectory building",
@@ -139,10 +150,9 @@ def format_header() -> str:
     return " ".join(fmt.format(name) for name, fmt in TABLE_COLUMNS)
 
 
-def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: DevPki) -> list[str]:
-    settings = {
-        "listen_address": address,
-        "metrics_port": metrics_port,
+def server_settings(plan: SimulationPlan) -> dict[str, object]:
+    """The server's settings for a plan, whichever way its fleet runs."""
+    return {
         "state_dir": plan.out_dir / "server-state",
         "num_rounds": plan.rounds,
         "seed": plan.seed,
@@ -162,6 +172,14 @@ def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: D
         "eval_every": plan.eval_every,
         "heartbeat_interval_s": 2.0,
         "max_long_poll_s": 5.0,
+    }
+
+
+def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: DevPki) -> list[str]:
+    settings = {
+        **server_settings(plan),
+        "listen_address": address,
+        "metrics_port": metrics_port,
         "tls_cert_file": pki.server_cert_file,
         "tls_key_file": pki.server_key_file,
         "tokens_file": pki.tokens_file,
@@ -170,26 +188,42 @@ def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: D
     return [sys.executable, "-m", "fedvru.server", *flags]
 
 
+def vehicle_config(plan: SimulationPlan, index: int) -> ClientConfig:
+    """Vehicle ``index``'s settings (its shard, seeds, speed and dropout); the network ones are the caller's."""
+    return ClientConfig(
+        insecure=True,
+        state_dir=plan.out_dir / "clients" / f"vehicle-{index}",
+        shard_index=index,
+        num_shards=plan.clients,
+        data_seed=plan.seed,
+        train_seed=plan.seed * 1000 + index,
+        slowdown=plan.slowdown_of(index),
+        dropout_probability=plan.dropout_probability,
+        dataset="ethucy" if plan.data is not None else "synthetic",
+        data_path=plan.data,
+        perceive_shard=plan.perceive_shards,
+    )
+
+
 def client_command(plan: SimulationPlan, index: int, address: str, pki: DevPki) -> list[str]:
-    command = [
-        sys.executable, "-m", "fedvru.client",
-        f"--server-address={address}",
-        f"--tls-ca-file={pki.ca_file}",
-        f"--token-file={pki.vehicles[index].token_file}",
-        f"--state-dir={plan.out_dir / 'clients' / f'vehicle-{index}'}",
-        f"--shard-index={index}",
-        f"--num-shards={plan.clients}",
-        f"--data-seed={plan.seed}",
-        f"--train-seed={plan.seed * 1000 + index}",
-        f"--slowdown={plan.slowdown_of(index)}",
-        f"--dropout-probability={plan.dropout_probability}",
-        "--long-poll-s=5",
+    """``fedvru client`` with vehicle ``index``'s settings, over TLS with its own token."""
+    config = vehicle_config(plan, index)
+    defaults = ClientConfig(insecure=True)
+    settings: dict[str, object] = {
+        "server_address": address,
+        "tls_ca_file": pki.ca_file,
+        "token_file": pki.vehicles[index].token_file,
+        "long_poll_s": 5.0,
+        **{
+            field: value
+            for field, value in config.__dict__.items()
+            if field != "insecure" and value != getattr(defaults, field)
+        },
+    }
+    flags = [
+        f"--{name.replace('_', '-')}" if value is True else f"--{name.replace('_', '-')}={value}" for name, value in settings.items()
     ]
-    if plan.data is not None:
-        command += ["--dataset=ethucy", f"--data-path={plan.data}"]
-    if plan.perceive_shards:
-        command.append("--perceive-shard")
-    return command
+    return [sys.executable, "-m", "fedvru.client", *flags]
 
 
 def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
@@ -258,6 +292,31 @@ def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
     return history
 
 
+def simulate_in_memory(plan: SimulationPlan, workers: int) -> list[dict[str, object]]:
+    """The same federation with its vehicles as virtual vehicles in this process (no network, no TLS).
+
+    The server side is the one round driver, service and store; ``workers`` threads run the
+    vehicles' training, so thousands of vehicles cost memory, not threads.
+    """
+    if (plan.out_dir / "server-state").exists():
+        raise ValueError(f"{plan.out_dir} already holds a simulation; choose another --out")
+    vehicles = []
+    for index in range(plan.clients):
+        config = vehicle_config(plan, index)
+        vehicles.append(
+            VirtualVehicle(f"vehicle-{index}", dataset_provider(config), config.train_seed, config.slowdown, config.dropout_probability)
+        )
+    sys.stdout.write(f"fleet of {plan.clients} virtual vehicles in memory, {workers} worker thread(s)\n{format_header()}\n")
+    config = ServerConfig(**{**server_settings(plan), "insecure": True, "metrics_port": 0})  # type: ignore[arg-type]
+    with tqdm(total=plan.rounds, desc="rounds", unit="round", file=sys.stderr, leave=False) as progress:
+        run = run_in_memory(config, vehicles, workers=workers, state_dir=plan.out_dir, on_commit=lambda *_: progress.update(1))
+    for entry in run.history:
+        sys.stdout.write(format_row(entry) + "\n")
+    (plan.out_dir / "history.json").write_text(json.dumps(run.history, indent=2) + "\n")
+    sys.stdout.write(f"wrote {plan.out_dir / 'history.json'}\n")
+    return run.history
+
+
 def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
     if args.clients < 1 or args.rounds < 1:
         raise ValueError("--clients and --rounds must be >= 1")
@@ -285,5 +344,5 @@ def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
 
 def run(args: argparse.Namespace) -> int:
     plan = plan_from_args(args)
-    history = simulate(plan)
+    history = simulate_in_memory(plan, args.workers) if args.in_memory else simulate(plan)
     return 0 if len(history) == plan.rounds else 1

@@ -3,9 +3,10 @@
 The protocol of Social GAN (Gupta et al., CVPR 2018): for each of the five scenes, train on the
 other four (``<scene>/train``), select nothing on the test scene, and report deterministic
 ADE/FDE in metres on ``<scene>/test`` (8 observed, 12 predicted steps at 2.5 Hz). Federated
-methods put one client on each training scene file and run through the same strategy and
-client training code as the gRPC service (``fedvru.server.inprocess``); clients evaluate on
-their local validation split every round, which gives the training curves. By default the
+methods put one virtual vehicle on each training scene file and run the server's own round
+driver, service and strategy with the real vehicle code, in memory
+(:mod:`fedvru.server.memory_fleet`); vehicles evaluate on their local validation split every
+round, which gives the training curves. By default the
 checkpoint kept is the epoch (or round) with the lowest ADE on the training scenes' ``val``
 split, as Social GAN selects its checkpoints; the test scene is never looked at. Best-of-20
 numbers are reported in a separate table and never mixed with the deterministic ones.
@@ -34,14 +35,18 @@ from fedvru.common.models import TrajectoryModel, build_model, collate_windows
 from fedvru.common.social_lstm import best_of_k_errors
 from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
 from fedvru.common.windows import OBS_LEN, SceneWindow
-from fedvru.server.inprocess import InProcessPlan, SimulatedClient, best_round, run_inprocess_federation
-from fedvru.server.strategy import ClientFitSettings, build_strategy
+from fedvru.common.datasets import GivenWindows
+from fedvru.server.config import ServerConfig
+from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
+from fedvru.server.service import ModelVersion
 
 log = logging.getLogger(__name__)
 
 FOLDS = ("eth", "hotel", "univ", "zara1", "zara2")
 CENTRAL_MODELS = {"vlstm": "vlstm", "olstm": "olstm", "slstm-central": "slstm"}
 METHODS = ("cv", "vlstm", "olstm", "slstm-central", "slstm-local", "slstm-fedavg", "slstm-fedprox")
+# Federated rounds wait for every vehicle: a deadline that CPU training never reaches.
+FEDERATED_DEADLINE_S = 24 * 3600.0
 PUBLISHED_SLSTM = {"eth": (1.09, 2.35), "hotel": (0.79, 1.76), "univ": (0.67, 1.40), "zara1": (0.47, 1.00),
                    "zara2": (0.56, 1.17)}
 
@@ -168,16 +173,35 @@ def _federated(
     plan: BenchmarkPlan, fold: FoldData, strategy_name: str, mu: float
 ) -> tuple[TrajectoryModel, list[dict[str, object]], int]:
     """The federated model and its curve, and the round kept (the best federated validation ADE, or the last)."""
-    clients = [SimulatedClient(name, windows, fold.val_of(name)) for name, windows in fold.train_by_scene.items()]
-    settings = ClientFitSettings(
+    vehicles = [
+        VirtualVehicle(name, GivenWindows(name, tuple(windows), tuple(fold.val_of(name))), train_seed=plan.seed * 1000 + index)
+        for index, (name, windows) in enumerate(fold.train_by_scene.items())
+    ]
+    everyone = len(vehicles)
+    config = ServerConfig(
+        insecure=True, metrics_port=0, num_rounds=plan.rounds, seed=plan.seed, model="slstm", strategy=strategy_name,  # type: ignore[arg-type]
         proximal_mu=mu, local_epochs=plan.local_epochs, batch_size=plan.batch_size, learning_rate=plan.learning_rate,
-        update_encoding="raw", topk_fraction=0.01, update_kind="delta",
+        min_available_clients=everyone, min_fit_clients=everyone, min_fit_results=everyone, min_evaluate_clients=everyone,
+        round_timeout_s=FEDERATED_DEADLINE_S, eval_timeout_s=FEDERATED_DEADLINE_S, eval_every=1,
     )
-    model, history = run_inprocess_federation(
-        "slstm", {}, clients, build_strategy(strategy_name, settings),
-        InProcessPlan(rounds=plan.rounds, seed=plan.seed, select_best=plan.select_on_validation),
-    )
-    return model, history, best_round(history) if plan.select_on_validation else plan.rounds
+    states: dict[int, dict[str, torch.Tensor]] = {}
+
+    def keep(round_number: int, model: ModelVersion) -> None:
+        states[round_number] = {name: tensor.clone() for name, tensor in model.state.items()}
+
+    run = run_in_memory(config, vehicles, on_commit=keep)
+    kept = best_round(run.history) if plan.select_on_validation else plan.rounds
+    model = build_model("slstm")
+    model.load_state_dict(states[kept])
+    return model, run.history, kept
+
+
+def best_round(history: Sequence[dict[str, object]]) -> int:
+    """The evaluated round with the lowest federated ADE (the earliest on a tie)."""
+    evaluated = [entry for entry in history if entry.get("ade") is not None]
+    if not evaluated:
+        raise ValueError("no round of this history was evaluated")
+    return int(min(evaluated, key=lambda entry: float(entry["ade"]))["round"])  # type: ignore[arg-type,call-overload]
 
 
 def _mu_label(mu: float) -> str:
