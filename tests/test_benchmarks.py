@@ -14,30 +14,32 @@ from conftest import REPO_ROOT, datasets_root
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_round_overhead_quick(tmp_path: Path) -> None:
+    # its rounds take a second; the time goes to five processes importing torch, minutes on a loaded machine
     result = subprocess.run(
         [sys.executable, str(REPO_ROOT / "benchmarks" / "round_overhead.py"), "--quick", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=110, cwd=REPO_ROOT,
+        capture_output=True, text=True, timeout=290, cwd=REPO_ROOT,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((tmp_path / "round_overhead.json").read_text())
     by_encoding = {entry["encoding"]: entry for entry in report["results"]}
     assert set(by_encoding) == {"raw", "fp16", "int8", "topk"}
     assert by_encoding["int8"]["bytes_up_per_round"] <= 0.26 * by_encoding["raw"]["bytes_up_per_round"]
+    steps = list(report["definitions"]["phases"])  # every step the server marks, explained, in its order
+    assert steps == ["dispatch", "first_result", "last_result", "close", "aggregate", "commit", "publish"]
     for entry in by_encoding.values():
         assert entry["rounds_measured"] == 2
         assert entry["bytes_up_per_round"] > 0 and entry["bytes_down_per_round"] > 0
-        for timing in ("round_ms", "fit_ms", "compute_max_ms", "own_work_max_ms", "end_to_end_max_ms"):
-            assert entry[timing]["median"] > 0, timing
-        for measured in entry["rounds"]:  # a client's phases nest: compute within own work within end to end
-            assert measured["compute_max_s"] <= measured["own_work_max_s"] <= measured["end_to_end_max_s"]
-            assert measured["overhead_b_s"] <= measured["overhead_c_s"] <= measured["overhead_a_s"]
-        # the server's own telemetry, over the measured rounds only: 3 clients x 2 rounds, 2 closes
-        assert entry["update_processing"]["count"] == 6 and entry["update_processing"]["mean_ms"] > 0
-        assert entry["round_close"]["count"] == 2 and entry["round_close"]["mean_ms"] > 0
+        assert entry["round_ms"]["median"] > 0 and entry["server_cpu_ms"]["median"] > 0
+        medians = [entry["phases_ms"][step] for step in steps]
+        assert medians == sorted(medians) and medians[-1] <= entry["round_ms"]["median"]
+        for measured in entry["rounds"]:  # the server's marks keep their order, within the round
+            offsets = [measured["phases_s"][step] for step in steps]
+            assert 0 <= offsets[0] and offsets == sorted(offsets) and offsets[-1] <= measured["round_s"]
+            assert measured["server_cpu_s"] > 0 and measured["clients_cpu_s"] > 0
     assert report["machine"]["cpu_count"] >= 1 and report["command"]
-    assert "overhead_c" in result.stdout and "overhead_a" in result.stdout
+    assert "server cpu ms" in result.stdout and "publish" in result.stdout
 
 
 @pytest.mark.timeout(120)
