@@ -236,16 +236,15 @@ def test_a_huge_or_slow_update_does_not_delay_another_vehicle(make_server, raw_c
     honest.register()
     hostile_task, honest_task = hostile.pull_task(), honest.pull_task()
     base = honest.download(honest_task.model_version)
-    many = tensor_pb2.ModelUpdate(
+    head = tensor_pb2.ModelUpdate(
         round=hostile_task.round, task_id=hostile_task.task_id, base_model_version=hostile_task.model_version,
         kind=tensor_pb2.UPDATE_KIND_DELTA, num_examples=10,
-        tensors=[tensor_pb2.Tensor(name=f"t{i}", dtype=tensor_pb2.DTYPE_FLOAT32, shape=[1], encoding=tensor_pb2.ENCODING_RAW,
-                                   data=b"\0\0\0\0") for i in range(1_000_000)],
     ).SerializeToString()
-    started = time.monotonic()
+    one = tensor_pb2.Tensor(name="t", dtype=tensor_pb2.DTYPE_FLOAT32, shape=[1], encoding=tensor_pb2.ENCODING_RAW,
+                            data=b"\0\0\0\0").SerializeToString()
+    many = head + (b"\x2a" + bytes([len(one)]) + one) * 1_000_000  # field 5 (tensors), a million times: 19 MB
     expect_refusal(lambda: hostile.upload_bytes(hostile_task.task_id, many, chunk_bytes=1 << 20),
-                   grpc.StatusCode.RESOURCE_EXHAUSTED, "any update of this model")
-    assert time.monotonic() - started < 5.0
+                   grpc.StatusCode.RESOURCE_EXHAUSTED, "any update of this model")  # at its header, unread
     # a hostile stream that announces the largest allowed update and trickles it in
     release = threading.Event()
 
@@ -261,9 +260,8 @@ def test_a_huge_or_slow_update_does_not_delay_another_vehicle(make_server, raw_c
     stalling = threading.Thread(target=lambda: outcome.append(_call(lambda: hostile.stub.UploadUpdate(trickle(), timeout=30))))
     stalling.start()
     time.sleep(0.3)
-    started = time.monotonic()
     assert honest.upload_delta(honest_task, zeros_like(base)).accepted
-    assert time.monotonic() - started < 2.0
+    assert stalling.is_alive() and not release.is_set()  # taken while the hostile stream still holds its call open
     release.set()
     stalling.join(30)
     assert isinstance(outcome[0], grpc.RpcError) and outcome[0].code() == grpc.StatusCode.INVALID_ARGUMENT

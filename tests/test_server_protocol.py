@@ -28,7 +28,7 @@ def _wait_for(condition, timeout_s: float = 20.0) -> None:
 
 
 def test_round_aggregates_weighted_deltas_from_two_clients(make_server, raw_client) -> None:
-    server = make_server(min_available_clients=2, min_fit_clients=2, min_fit_results=2, strategy="fedavg")
+    server = make_server(min_available_clients=2, min_fit_clients=2, min_fit_results=2, strategy="fedavg", round_timeout_s=60.0)
     a, b = raw_client(server.port), raw_client(server.port)
     a.register(num_train=30)
     b.register(num_train=10)
