@@ -218,10 +218,8 @@ class FederationConnection:
 
         return self._with_retries(f"download of model v{version}", download)
 
-    def upload_update(
-        self, client_id: str, task_id: str, payload: bytes, on_sent: Callable[[], None] | None = None
-    ) -> federation_pb2.UploadResponse:
-        """Stream the update; ``on_sent`` is called when gRPC has taken the last chunk (before the ack)."""
+    def upload_update(self, client_id: str, task_id: str, payload: bytes) -> federation_pb2.UploadResponse:
+        """Stream the update: a header chunk, then the serialized ModelUpdate in chunks."""
 
         def chunks() -> Iterator[federation_pb2.UpdateChunk]:
             yield federation_pb2.UpdateChunk(
@@ -229,8 +227,6 @@ class FederationConnection:
             )
             for part in split_bytes(payload, self._chunk_bytes):
                 yield federation_pb2.UpdateChunk(data=part)
-            if on_sent is not None:
-                on_sent()
 
         return self._with_retries(
             f"upload of task {task_id}", lambda: self._stub.UploadUpdate(chunks(), timeout=self._rpc_timeout_s)

@@ -85,11 +85,7 @@ class DirectConnection:
     def download_model(self, client_id: str, version: int) -> bytes:
         return self._call(self._service.model_payload, client_id, version)
 
-    def upload_update(
-        self, client_id: str, task_id: str, payload: bytes, on_sent: Callable[[], None] | None = None
-    ) -> federation_pb2.UploadResponse:
-        if on_sent is not None:
-            on_sent()
+    def upload_update(self, client_id: str, task_id: str, payload: bytes) -> federation_pb2.UploadResponse:
         self._call(self._service.submit_update, client_id, task_id, payload)
         return federation_pb2.UploadResponse(accepted=True, detail=f"task {task_id} accepted")
 
