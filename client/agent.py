@@ -138,10 +138,6 @@ class VehicleAgent:
             self.register()
             heartbeats.start()
             while not self._stop.is_set():
-                if self._forgotten.is_set():
-                    self._forgotten.clear()
-                    log.warning("the server does not know client id %s; registering again", self.client_id)
-                    self.register()
                 if self.take_part():
                     log.info("federation finished after %d rounds trained here", self.rounds_trained)
                     return
@@ -153,7 +149,12 @@ class VehicleAgent:
                 heartbeats.join()
 
     def take_part(self) -> bool:
-        """Pull one task and do it; True once the federation has finished."""
+        """Pull one task and do it (registering again first if the server forgot this client id); True once the
+        federation has finished."""
+        if self._forgotten.is_set():
+            self._forgotten.clear()
+            log.warning("the server does not know client id %s; registering again", self.client_id)
+            self.register()
         task: federation_pb2.Task | None = None
         try:
             response = self._connection.pull_task(self.client_id, self.config.long_poll_s)

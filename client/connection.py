@@ -20,7 +20,7 @@ import grpc
 
 from fedvru.client.security import ChannelSecurity
 from fedvru.common.codec import split_bytes
-from fedvru.common.retry_policy import grpc_reconnect_options
+from fedvru.common.retry_policy import REASON_METADATA, grpc_reconnect_options
 from fedvru.proto import federation_pb2, federation_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -29,8 +29,6 @@ RETRYABLE_CODES = frozenset(
     {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED, grpc.StatusCode.ABORTED}
 )
 GRPC_MESSAGE_LIMIT_BYTES = 16 << 20
-# Trailing metadata in which the server names the reason of a refusal (server/transport.py).
-REASON_METADATA = "fedvru-reason"
 # While the server stays unreachable, warn at its first failure and then at most this often.
 UNREACHABLE_WARNING_INTERVAL_S = 30.0
 

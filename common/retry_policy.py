@@ -7,6 +7,9 @@ settings, so the server derives its grace from them instead of guessing a number
 
 from __future__ import annotations
 
+# Trailing metadata of every refusal: its reason label, so a vehicle can tell "this task is over"
+# from "this vehicle is unknown" without parsing the human-readable details.
+REASON_METADATA = "fedvru-reason"
 DEFAULT_INITIAL_BACKOFF_S = 0.5
 DEFAULT_MAX_BACKOFF_S = 20.0
 DEFAULT_RPC_TIMEOUT_S = 30.0

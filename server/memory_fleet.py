@@ -74,7 +74,7 @@ class DirectConnection:
         interval_ms = int(self._service.config.heartbeat_interval_s * 1000)
         return federation_pb2.RegisterResponse(client_id=client_id, heartbeat_interval_ms=interval_ms)
 
-    def heartbeat(self, client_id: str, timeout_s: float | None = None) -> None:
+    def heartbeat(self, client_id: str) -> None:
         self._call(self._service.heartbeat, client_id)
 
     def pull_task(self, client_id: str, max_wait_s: float) -> federation_pb2.PullTaskResponse:

@@ -33,6 +33,7 @@ import grpc
 from google.protobuf.message import DecodeError
 
 from fedvru.common.codec import split_bytes
+from fedvru.common.retry_policy import REASON_METADATA
 from fedvru.proto import federation_pb2, federation_pb2_grpc
 from fedvru.server.auth import ANYBODY, Caller, VehicleAuthenticator
 from fedvru.server.errors import ErrorKind, RequestRejected
@@ -55,9 +56,6 @@ STATUS_OF_KIND = {
 # Refusals worth a log line: someone presenting bad credentials or acting as another vehicle.
 LOGGED_KINDS = frozenset({ErrorKind.UNAUTHENTICATED, ErrorKind.PERMISSION_DENIED})
 AUTHORIZATION_METADATA = "authorization"
-# Trailing metadata of every refusal: the reason label, so a vehicle can tell "this task is over"
-# from "this vehicle is unknown" without parsing the human-readable details.
-REASON_METADATA = "fedvru-reason"
 COMMON_NAME_PROPERTY = "x509_common_name"
 
 

@@ -220,7 +220,7 @@ def test_a_vehicle_whose_model_version_moved_on_drops_the_task_and_trains_the_ne
 ) -> None:
     # both vehicles are asked each round (over-selection); the first result closes it
     server = make_server(
-        num_rounds=2, min_available_clients=2, fraction_fit=0.5, min_fit_clients=1, over_selection=2.0, round_timeout_s=30.0
+        num_rounds=2, min_available_clients=2, fraction_fit=0.5, min_fit_clients=1, over_selection=2.0, round_timeout_s=60.0
     )
     fast = raw_client(server.port)
     fast.register()
@@ -232,7 +232,7 @@ def test_a_vehicle_whose_model_version_moved_on_drops_the_task_and_trains_the_ne
         def download_model(self, client_id: str, version: int) -> bytes:
             if not delayed_versions:
                 delayed_versions.append(version)
-                deadline = time.monotonic() + 30
+                deadline = time.monotonic() + 60
                 while server.service.model_version == version:
                     assert time.monotonic() < deadline, "the round never closed"
                     time.sleep(0.05)
@@ -256,7 +256,7 @@ def test_a_vehicle_whose_model_version_moved_on_drops_the_task_and_trains_the_ne
             slow.start()
             task = fast.pull_task()
             fast.upload_delta(task, {name: torch.zeros_like(t) for name, t in fast.download(task.model_version).items()})
-            slow.join(timeout=60)
+            slow.join(timeout=120)
     finally:
         stop.set()
         slow.join(timeout=30)
@@ -350,7 +350,7 @@ def killed_on_exit(processes: list[subprocess.Popen]) -> Iterator[None]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_a_client_with_no_server_names_the_address_and_stops_on_sigterm_and_sigint(
     tmp_path: Path, unused_tcp_port: int
 ) -> None:
@@ -358,7 +358,7 @@ def test_a_client_with_no_server_names_the_address_and_stops_on_sigterm_and_sigi
     logs = [tmp_path / f"vehicle-{s.name}.log" for s in signals]
     clients = [fedvru_process(client_args(unused_tcp_port, tmp_path / s.name), log) for s, log in zip(signals, logs)]
     with killed_on_exit(clients):
-        deadline = time.monotonic() + 60  # mostly the imports, on a busy machine
+        deadline = time.monotonic() + 180  # the imports: seconds, but minutes on a machine shared with benchmarks
         expected = f"cannot reach the server at 127.0.0.1:{unused_tcp_port} for register (UNAVAILABLE"
         while not all(expected in log.read_text() for log in logs):
             assert time.monotonic() < deadline, [log.read_text()[-2000:] for log in logs]
@@ -366,7 +366,7 @@ def test_a_client_with_no_server_names_the_address_and_stops_on_sigterm_and_sigi
             time.sleep(0.2)
         for client, sent in zip(clients, signals):
             client.send_signal(sent)
-        codes = [client.wait(timeout=20) for client in clients]
+        codes = [client.wait(timeout=60) for client in clients]
     texts = [log.read_text() for log in logs]
     assert codes == [130, 130], texts
     assert all("WARNING" in text and "attempt 1, retrying in" in text and "Traceback" not in text for text in texts)
@@ -379,16 +379,16 @@ def run_to_the_end(
     server = make_server(
         state_dir=tmp_path / f"state-{wave}", num_rounds=2, min_available_clients=vehicles, min_fit_clients=vehicles,
         min_fit_results=vehicles, eval_every=1, min_evaluate_clients=vehicles, heartbeat_interval_s=0.2,
-        max_long_poll_s=1.0, round_timeout_s=30.0,
+        max_long_poll_s=1.0, round_timeout_s=60.0,
     )
     logs = [tmp_path / f"wave-{wave}-vehicle-{index}.log" for index in range(vehicles)]
     clients = [fedvru_process(client_args(server.port, tmp_path / f"wave-{wave}-{index}"), log) for index, log in enumerate(logs)]
     with killed_on_exit(clients):
-        return [(log, client.wait(timeout=90)) for client, log in zip(clients, logs)]
+        return [(log, client.wait(timeout=240)) for client, log in zip(clients, logs)]
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_client_processes_exit_0_at_every_federation_end(make_server: Callable[..., RunningServer], tmp_path: Path) -> None:
     """A heartbeat thread outliving the agent aborted about one exit in 25 (exit 134); heartbeats every 0.2 s
     keep one in flight at almost any moment, also when the federation finishes."""

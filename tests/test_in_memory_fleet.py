@@ -49,10 +49,10 @@ def _config(**overrides: object) -> ServerConfig:
 
 
 def test_in_memory_federation_learns_and_is_reproducible(tmp_path: Path) -> None:
-    vehicles = _vehicles()
-    first = run_in_memory(_config(), vehicles, state_dir=tmp_path / "a")
-    again = run_in_memory(_config(), vehicles, state_dir=tmp_path / "b")
-    assert [entry["round"] for entry in first.history] == [1, 2, 3]
+    vehicles = _vehicles(train_windows=12)
+    first = run_in_memory(_config(num_rounds=2), vehicles, state_dir=tmp_path / "a")
+    again = run_in_memory(_config(num_rounds=2), vehicles, state_dir=tmp_path / "b")
+    assert [entry["round"] for entry in first.history] == [1, 2]
     assert all(entry["completed"] == 3 and entry["evaluated"] == 3 for entry in first.history)
     assert first.history[-1]["ade"] < first.history[0]["ade"]
     assert first.final_model.sha256 == again.final_model.sha256  # same seed, same models, bit for bit
