@@ -45,16 +45,19 @@ Definitions, per fleet size N:
   ``offline_after_missed_heartbeats`` x ``heartbeat_interval_s``), so heartbeats answered late
   show here.
 * vehicle errors: calls that ended with a status instead of an answer, by method and code, up to
-  the window's end; those after it (the server lingering and exiting) are counted apart. The
-  server enforces a call's deadline too and resets the stream, so a call answered too late ends
-  CANCELLED or DEADLINE_EXCEEDED, whichever side's timer fires first.
+  the window's end; those after it (the server lingering and exiting) are counted apart. A call
+  answered after its deadline ends DEADLINE_EXCEEDED. CANCELLED, within about a second, is the
+  server's gRPC core refusing calls that its application takes too slowly: beyond
+  ``grpc.server.max_pending_requests`` (1,000) calls waiting to be handed to the handlers it drops
+  new ones at random, beyond the hard limit (3,000) all of them, before any handler or
+  interceptor sees them.
 * registration time: first Register sent to the last answered (connection set-up and TLS
   handshakes included, the idle span left out); per-call latency median / max.
 * server memory: VmRSS before round 1 (N - 1 registered) and at the end of the window, VmHWM
   (peak) at the end; sockets: socket descriptors of the server process at the end of the window.
 * server probe: a health check sent every second over a connection of its own, answered by the
   same event loop as the vehicles: its answer time (median / max over the window) is the
-  server's backlog, plus this process's own delay.
+  server's backlog, plus this process's own delay; probes without an answer are counted by code.
 * fleet CPU: this process's CPU over the window, and the largest delay of its event loop (a
   timer due every 0.25 s): a saturated fleet process stretches round times, not server CPU.
 
@@ -292,6 +295,7 @@ class FleetResult:
     server_at_end: ProcessSample
     server_sockets: int
     server_probe_s: Spread | None  # a health check's answer time within the window, each second
+    server_probe_failures: dict[str, int]  # health checks without an answer, by status code
     loop_lag_max_s: float
     errors: dict[str, int]  # "Method STATUS" -> calls, up to the window's end
     errors_after_window: dict[str, int]  # the same after it: the server's linger and exit
@@ -497,6 +501,7 @@ class Fleet:
         self._probe_channel = grpc.aio.secure_channel(f"127.0.0.1:{port}", credentials, options=options)
         self._probe = health_pb2_grpc.HealthStub(self._probe_channel)
         self.probe_latency_s: list[float] = []  # within the measured window
+        self.probe_failures: Counter[str] = Counter()  # by status code, within the measured window
         self._vehicles = [
             Vehicle(
                 files.vehicle_id,
@@ -675,12 +680,14 @@ class Fleet:
         request = health_pb2.HealthCheckRequest(service="")
         while True:
             started = time.perf_counter()
+            in_window = self.window_start is not None and self.window_end is None
             try:
                 await self._probe.Check(request, timeout=self._plan.timeout_s)
-            except grpc.aio.AioRpcError:
-                pass  # a server that stopped: the run's end tells why
+            except grpc.aio.AioRpcError as error:
+                if in_window:
+                    self.probe_failures[error.code().name] += 1
             else:
-                if self.window_start is not None and self.window_end is None:
+                if in_window:
                     self.probe_latency_s.append(time.perf_counter() - started)
             await asyncio.sleep(max(0.0, PROBE_INTERVAL_S - (time.perf_counter() - started)))
 
@@ -790,6 +797,7 @@ def run_fleet(plan: FleetPlan, work_dir: Path) -> FleetResult:
         server_at_end=end.server,
         server_sockets=fleet.server_sockets,
         server_probe_s=Spread.of(fleet.probe_latency_s),
+        server_probe_failures=dict(fleet.probe_failures),
         loop_lag_max_s=fleet.loop_lag_max_s,
         errors=dict(sorted(fleet.errors_in_window.items())),
         errors_after_window=dict(sorted((fleet.errors - Counter(fleet.errors_in_window)).items())),
@@ -861,6 +869,11 @@ def _percent(share: float | None) -> str:
     return "-" if share is None else f"{100 * share:.0f}"
 
 
+def _probe_text(result: FleetResult) -> str:
+    lost = sum(result.server_probe_failures.values())
+    return _spread_text(result.server_probe_s, digits=2) + (f" ({lost} unanswered)" if lost else "")
+
+
 def _updates_per_round(result: FleetResult) -> str:
     accepted = [r.accepted for r in result.rounds] or [0]
     return f"{min(accepted)}-{max(accepted)} of {result.plan.sampled}"
@@ -884,7 +897,7 @@ def print_report(results: Sequence[FleetResult], goal_list: Sequence[Goal], out_
                     _updates_per_round(r),
                     "-" if r.cpu_ms_per_update is None else f"{r.cpu_ms_per_update:.2f}",
                     "-" if r.calls_per_update is None else f"{r.calls_per_update:.2f}",
-                    _percent(r.window.server_core_share), _spread_text(r.server_probe_s, digits=2),
+                    _percent(r.window.server_core_share), _probe_text(r),
                     _percent(r.window.fleet_core_share), f"{r.loop_lag_max_s:.2f}",
                     _errors_text(r.errors),
                 )
