@@ -23,7 +23,8 @@ from collections.abc import Callable
 from fedvru.server.selection import sample_clients
 from fedvru.server.service import KIND_EVALUATE, KIND_FIT, FederationService, ModelVersion, OpenPhase, record_accepted
 from fedvru.server.store import PHASE_DONE, PHASE_EVALUATE, PHASE_FAILED, PHASE_FIT, RoundRecord, TaskRecord
-from fedvru.server.strategy import AggregationError, EvaluationResult
+from fedvru.common.training import EvaluationResult
+from fedvru.server.strategy import AggregationError
 from fedvru.server.validation import decode_delta, first_non_finite, parse_update
 
 log = logging.getLogger(__name__)

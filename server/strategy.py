@@ -16,6 +16,7 @@ from typing import ClassVar
 
 import torch
 
+from fedvru.common.training import EvaluationResult
 from fedvru.server.config import EncodingName
 
 State = dict[str, torch.Tensor]
@@ -32,16 +33,6 @@ class ClientFitSettings:
     update_encoding: EncodingName
     topk_fraction: float
     update_kind: str  # "delta" or "full"
-
-
-@dataclass(frozen=True)
-class EvaluationResult:
-    """One client's evaluation of a global model on its local test split."""
-
-    num_examples: int
-    ade_m: float
-    fde_m: float
-    loss: float
 
 
 @dataclass(frozen=True)
