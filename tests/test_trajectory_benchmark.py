@@ -12,6 +12,17 @@ from conftest import datasets_root
 
 pytestmark = pytest.mark.timeout(300)
 
+WALL_CLOCK_KEYS = {"duration_s", "phases"}
+
+
+def without_wall_clock(value: object) -> object:
+    """The learning figures of a benchmark output, without the timings that differ between any two runs."""
+    if isinstance(value, dict):
+        return {key: without_wall_clock(item) for key, item in value.items() if key not in WALL_CLOCK_KEYS}
+    if isinstance(value, list):
+        return [without_wall_clock(item) for item in value]
+    return value
+
 
 def test_quick_benchmark_writes_tables_curves_and_plots(tmp_path: Path) -> None:
     data = datasets_root() / "eth_ucy"
@@ -47,7 +58,7 @@ def test_parallel_folds_give_the_serial_numbers(tmp_path: Path) -> None:
     assert main([*common, "--out", str(tmp_path / "serial")]) == 0
     assert main([*common, "--out", str(tmp_path / "parallel"), "--workers", "2"]) == 0
     for name in ("results.json", "results_best_of_20.json", "curves.json", "selected.json"):
-        serial = json.loads((tmp_path / "serial" / name).read_text())
-        parallel = json.loads((tmp_path / "parallel" / name).read_text())
+        serial = without_wall_clock(json.loads((tmp_path / "serial" / name).read_text()))
+        parallel = without_wall_clock(json.loads((tmp_path / "parallel" / name).read_text()))
         assert parallel == serial, name
         assert list(parallel["slstm-fedavg"]) == ["zara1", "hotel"] + (["avg"] if name.startswith("results") else [])
