@@ -170,6 +170,7 @@ def noise_update(task: federation_pb2.Task, model: GlobalModel, generator: torch
         kind=tensor_pb2.UPDATE_KIND_DELTA,
         tensors=encode_state(delta, settings.update_encoding, topk_fraction=settings.topk_fraction),
         num_examples=EXAMPLES_PER_CLIENT,
+        local_steps=1,
     ).SerializeToString()
 
 

@@ -1,6 +1,7 @@
 """The vehicle agent: register, long-poll for tasks, train or evaluate locally, report back.
 
-Only model updates and aggregate metrics leave the vehicle; its trajectories never do.
+Only model updates and aggregate metrics leave the vehicle; its trajectories never do, nor do its
+local optimiser's buffers or its top-k residual, which stay in its memory between rounds.
 """
 
 from __future__ import annotations
@@ -17,17 +18,25 @@ import torch
 
 from fedvru.client.config import ClientConfig
 from fedvru.client.connection import FederationConnection, RefusalScope, ServerRefused, Stopped
+from fedvru.client.error_feedback import TopkErrorFeedback
 from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
 from fedvru.common.models import TrajectoryModel, build_model
-from fedvru.common.training import LocalTrainingConfig, compute_update, evaluate
+from fedvru.common.privacy import private_update
+from fedvru.common.training import ClientOptimizerName, LocalTrainingConfig, OptimizerMemory, compute_update, evaluate
 from fedvru.common.windows import SceneWindow
 from fedvru.proto import federation_pb2, tensor_pb2
 
 log = logging.getLogger(__name__)
 
 CLIENT_ID_FILE = "client_id"
+CLIENT_OPTIMIZER_OF_PROTO: dict[int, ClientOptimizerName] = {
+    federation_pb2.CLIENT_OPTIMIZER_UNSPECIFIED: "adam",  # a server from before the field: Adam, as vehicles then ran
+    federation_pb2.CLIENT_OPTIMIZER_ADAM: "adam",
+    federation_pb2.CLIENT_OPTIMIZER_SGD: "sgd",
+    federation_pb2.CLIENT_OPTIMIZER_RMSPROP: "rmsprop",
+}
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,8 @@ class VehicleAgent:
         self._train_windows: list[SceneWindow] = provider.train_windows()
         self._test_windows: list[SceneWindow] = provider.test_windows()
         self._global: GlobalModel | None = None
+        self._optimizer_memory = OptimizerMemory()  # used when the server says keep_client_optimizer_state
+        self._error_feedback = TopkErrorFeedback()
         self._finished_tasks: set[str] = set()
         self._heartbeat_interval_s = 0.0
         self._heartbeats_stop = threading.Event()
@@ -214,6 +225,13 @@ class VehicleAgent:
         settings = task.config
         budget_s = task.deadline_in_ms / 1000.0 * self.config.time_budget_fraction - (time.monotonic() - received_at)
         send_delta = settings.update_kind != tensor_pb2.UPDATE_KIND_FULL
+        optimizer = CLIENT_OPTIMIZER_OF_PROTO.get(settings.client_optimizer)
+        if optimizer is None:
+            log.warning("round %d: dropped task %s: unknown client optimizer %d", task.round, task.task_id, settings.client_optimizer)
+            self._finished_tasks.add(task.task_id)
+            return
+        if not settings.keep_client_optimizer_state:
+            self._optimizer_memory = OptimizerMemory()
         local = compute_update(
             global_model.instantiate(),
             self._train_windows,
@@ -225,20 +243,32 @@ class VehicleAgent:
                 time_budget_s=max(0.0, budget_s),
                 seed=self.config.train_seed * 100_003 + task.round,
                 slowdown=self.config.slowdown,
+                optimizer=optimizer,
             ),
             send_delta=send_delta,
+            optimizer_memory=self._optimizer_memory if settings.keep_client_optimizer_state else None,
         )
         result = local.result
         if result.local_steps == 0:
             log.warning("round %d: the time budget of %.1f s allowed no training step; nothing sent", task.round, budget_s)
             self._finished_tasks.add(task.task_id)
             return
+        topk_fraction = settings.topk_fraction or 0.01
+        # DP: clipped (and in distributed mode noised) here, before anything leaves the vehicle
+        sent = local.tensors
+        if settings.dp_clip_norm > 0:
+            sent = private_update(local.tensors, settings.dp_clip_norm, settings.dp_noise_stddev)
+        if settings.topk_error_feedback and send_delta and settings.update_encoding == tensor_pb2.ENCODING_TOPK_SPARSE:
+            tensors = self._error_feedback.encode(sent, task.model_version, topk_fraction)
+        else:
+            self._error_feedback.reset()
+            tensors = encode_state(sent, settings.update_encoding, topk_fraction=topk_fraction)
         update = tensor_pb2.ModelUpdate(
             round=task.round,
             task_id=task.task_id,
             base_model_version=task.model_version,
             kind=tensor_pb2.UPDATE_KIND_DELTA if send_delta else tensor_pb2.UPDATE_KIND_FULL,
-            tensors=encode_state(local.tensors, settings.update_encoding, topk_fraction=settings.topk_fraction or 0.01),
+            tensors=tensors,
             num_examples=result.num_examples,
             local_steps=result.local_steps,
             metrics={
@@ -248,7 +278,11 @@ class VehicleAgent:
                 "budget_exhausted": float(result.budget_exhausted),
             },
         )
-        self._connection.upload_update(self.client_id, task.task_id, update.SerializeToString())
+        try:
+            self._connection.upload_update(self.client_id, task.task_id, update.SerializeToString())
+        except ServerRefused:
+            self._error_feedback.refused()
+            raise
         self.rounds_trained += 1
         log.info(
             "round %d: sent %d steps (%.2f epochs, loss %.4f%s)",

@@ -16,6 +16,8 @@ from fedvru.client.security import channel_security
 from fedvru.common.cli import add_config_file_argument
 from fedvru.common.config import add_config_arguments, config_from_args
 from fedvru.common.datasets import AnnotationShard, DatasetProvider, files_shard, synthetic_shard
+from fedvru.common.nuscenes import nuscenes_shard, vru_categories
+from fedvru.common.sdd import sdd_shard, vru_classes
 from fedvru.perception.pipeline import (
     PerceivedShardProvider,
     PerceptionConfig,
@@ -55,6 +57,12 @@ def dataset_provider(config: ClientConfig) -> DatasetProvider:
     if config.dataset == "ethucy":
         assert config.data_path is not None
         shard = files_shard(config.data_path, config.shard_index, config.num_shards)
+    elif config.dataset == "sdd":
+        assert config.data_path is not None
+        shard = sdd_shard(config.data_path, config.shard_index, config.num_shards, vru_classes(config.with_cyclists))
+    elif config.dataset == "nuscenes":
+        assert config.data_path is not None
+        shard = nuscenes_shard(config.data_path, config.shard_index, config.num_shards, vru_categories(config.with_cyclists))
     else:
         shard = synthetic_shard(config.shard_index, config.num_shards, config.data_seed)
     if not config.perceive_shard:

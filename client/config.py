@@ -21,16 +21,25 @@ TOKEN_ENVIRONMENT_VARIABLE = "FEDVRU_TOKEN"
 class ClientConfig:
     server_address: str = setting("127.0.0.1:50051", "host:port of the aggregation server")
     state_dir: Path = setting(Path("fedvru-client"), "folder keeping this vehicle's persistent client id")
-    dataset: Literal["synthetic", "ethucy", "perception"] = setting(
-        "synthetic", "training data: built-in synthetic crowds, ETH/UCY-format files, or what this vehicle's camera saw"
+    dataset: Literal["synthetic", "ethucy", "sdd", "nuscenes", "perception"] = setting(
+        "synthetic",
+        "training data: built-in synthetic crowds, ETH/UCY-format files, Stanford Drone annotations, "
+        "nuScenes tables, or what this vehicle's camera saw",
     )
-    data_path: Path | None = setting(None, "folder or file of ETH/UCY-format trajectories (dataset=ethucy)")
+    data_path: Path | None = setting(
+        None,
+        "dataset=ethucy: folder or file of ETH/UCY-format trajectories; sdd: the folder holding estimated_scales.yaml; "
+        "nuscenes: the tables folder <dataroot>/<version> (e.g. .../v1.0-mini)",
+    )
+    with_cyclists: bool = setting(
+        False, "dataset=sdd or nuscenes: cyclists too (SDD Biker, nuScenes ridden bicycles); otherwise pedestrians only"
+    )
     shard_index: int = setting(0, "which shard of the data this vehicle holds")
     num_shards: int = setting(1, "how many shards the data is split into")
     data_seed: int = setting(0, "seed of the synthetic crowds")
     perceive_shard: bool = setting(
         False,
-        "a simulated vehicle: train on its shard (synthetic or ethucy) as seen through a virtual top-down camera, "
+        "a simulated vehicle: train on its shard (synthetic, ethucy, sdd or nuscenes) as seen through a virtual top-down camera, "
         "emulated detections → SORT → trajectories, instead of on the annotations themselves",
     )
     perceive_shard_metres_per_pixel: float = setting(
@@ -75,7 +84,8 @@ class ClientConfig:
 
     def __post_init__(self) -> None:
         require(self.num_shards >= 1 and 0 <= self.shard_index < self.num_shards, "need 0 <= shard_index < num_shards")
-        require(self.dataset != "ethucy" or self.data_path is not None, "dataset=ethucy needs data_path")
+        require(self.dataset not in ("ethucy", "sdd", "nuscenes") or self.data_path is not None,
+                f"dataset={self.dataset} needs data_path")
         require(self.dataset != "perception" or self.perception_source is not None, "dataset=perception needs perception_source")
         require(
             self.dataset != "perception" or (self.perception_homography is None) != (self.perception_metres_per_pixel is None),

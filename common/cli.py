@@ -27,7 +27,7 @@ COMMANDS = {
     ),
     "benchmark": (
         "fedvru.server.trajectory_benchmark",
-        "Benchmark forecasters on ETH/UCY leave-one-scene-out: centralized vs local vs FedAvg vs FedProx.",
+        "Benchmark forecasters: ETH/UCY leave-one-scene-out, or clients across ETH/UCY, SDD and nuScenes.",
     ),
     "track": ("fedvru.perception.mot", "Track MOTChallenge detections with SORT and write MOTChallenge tracks."),
     "perceive": (

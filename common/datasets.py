@@ -3,14 +3,16 @@
 A provider yields windows of its own scenes only, so a fleet of providers over different
 domains (or different recordings) is a non-IID federated partition. Without a given split,
 each scene is cut by time: the first ``TRAIN_FRACTION`` of its time span trains, the rest tests;
-windows are cut from each part separately so none straddles the split.
+windows are cut from each part separately so none straddles the split. Recordings too short for
+that (a nuScenes scene lasts 20 s, its last fifth 4 s, less than one 7.6 s window) are cut by
+track instead (:func:`deal_tracks`): each agent belongs to one part.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Literal, NamedTuple, Protocol, runtime_checkable
@@ -258,6 +260,106 @@ class EthUcyFilesProvider(SplitsOnceProvider):
 
     def _compute_splits(self) -> WindowSplits:
         return windows_of_splits(self.row_splits(), self._description)
+
+
+def label_windows(windows: list[SceneWindow], labels_by_id: Mapping[int, str]) -> list[SceneWindow]:
+    """The windows with ``agent_labels`` filled in from each agent's id."""
+    return [
+        replace(window, agent_labels=tuple(labels_by_id[int(agent_id)] for agent_id in window.agent_ids))
+        for window in windows
+    ]
+
+
+@dataclass(frozen=True)
+class LabelledRows:
+    """One recording's rows ``frame agent_id x_m y_m`` and the class of each agent id (``None``: unlabelled)."""
+
+    scene: str
+    rows: np.ndarray
+    labels_by_id: Mapping[int, str] | None
+
+    def windows(self) -> list[SceneWindow]:
+        windows = windows_from_rows(self.rows, self.scene)
+        return windows if self.labels_by_id is None else label_windows(windows, self.labels_by_id)
+
+
+def deal_tracks(recording: LabelledRows, shares: Sequence[int]) -> list[LabelledRows]:
+    """The recording cut by agent into ``len(shares)`` parts, ``shares[i]`` of every ``sum(shares)`` agents each.
+
+    Agents are taken in order of first appearance (then id) and dealt in turn, so every part
+    spans the whole recording and no agent is in two parts. Each part's windows hold only its
+    own agents: the others are neither predicted nor seen as neighbours.
+    """
+    if not shares or any(share < 1 for share in shares):
+        raise ValueError(f"shares must be positive counts, got {list(shares)}")
+    rows = recording.rows
+    ids, first_rows = np.unique(rows[:, 1], return_index=True)
+    order = ids[np.lexsort((ids, rows[first_rows, 0]))]
+    part_of_turn = np.repeat(np.arange(len(shares)), shares)
+    part_of_id = dict(zip(order.tolist(), part_of_turn[np.arange(order.size) % part_of_turn.size].tolist()))
+    part_of_row = np.fromiter((part_of_id[agent] for agent in rows[:, 1].tolist()), dtype=np.int64, count=rows.shape[0])
+    parts = []
+    for part in range(len(shares)):
+        mask = part_of_row == part
+        kept = {int(agent) for agent in np.unique(rows[mask, 1])}
+        labels = None if recording.labels_by_id is None else {
+            agent: label for agent, label in recording.labels_by_id.items() if agent in kept
+        }
+        parts.append(LabelledRows(recording.scene, rows[mask], labels))
+    return parts
+
+
+# A vehicle of a by-track dataset tests on one agent in five, like the time split's last fifth.
+TRACK_SHARES = (4, 1)
+
+
+class TrackSplitProvider(SplitsOnceProvider):
+    """One vehicle's share of labelled recordings too short to cut by time, split by track.
+
+    With at least ``num_shards`` recordings they are dealt whole, round-robin; otherwise every
+    recording's agents are dealt among the shards (:func:`deal_tracks`). Each share's agents are
+    then dealt 4:1 into train and test. ``recordings`` is called on first use.
+    """
+
+    def __init__(
+        self, domain: str, description: str, recordings: Callable[[], list[LabelledRows]],
+        shard_index: int = 0, num_shards: int = 1,
+    ) -> None:
+        _check_shard(shard_index, num_shards)
+        self._domain = domain
+        self._description = description if num_shards == 1 else f"shard {shard_index} of {num_shards} of {description}"
+        self._recordings = recordings
+        self._shard_index = shard_index
+        self._num_shards = num_shards
+
+    @property
+    def domain(self) -> str:
+        return self._domain
+
+    @property
+    def description(self) -> str:
+        return self._description
+
+    def _share(self) -> list[LabelledRows]:
+        recordings = self._recordings()
+        if len(recordings) >= self._num_shards:
+            return recordings[self._shard_index :: self._num_shards]
+        return [deal_tracks(recording, [1] * self._num_shards)[self._shard_index] for recording in recordings]
+
+    def _halves(self) -> list[list[LabelledRows]]:
+        return [deal_tracks(recording, TRACK_SHARES) for recording in self._share()]
+
+    def row_splits(self) -> RowSplits:
+        """The share's train and test agents' rows (labels dropped), as a perceived shard needs them."""
+        halves = self._halves()
+        return ([SceneRows(train.scene, train.rows) for train, _ in halves],
+                [SceneRows(test.scene, test.rows) for _, test in halves])
+
+    def _compute_splits(self) -> WindowSplits:
+        halves = self._halves()
+        train = [window for part, _ in halves for window in part.windows()]
+        test = [window for _, part in halves for window in part.windows()]
+        return require_windows(train, "train", self._description), require_windows(test, "test", self._description)
 
 
 def client_seed(seed: int, index: int) -> int:

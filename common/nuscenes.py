@@ -18,6 +18,9 @@ Conversion:
   onto a 0.4 s grid counted from the scene's first sample, only between consecutive samples where
   the agent is annotated: a gap (a missed sample) splits the track, and each part gets its own
   agent id, so no window bridges it. Frame numbers (``start_frame``) count 0.4 s grid steps.
+- Each scene is one recording (about 20 s); its ``log``'s ``location`` (boston-seaport,
+  singapore-onenorth, ...) says which city it is from. A vehicle's share (:func:`nuscenes_shard`)
+  is split by track: a scene's last fifth (4 s) is shorter than one window.
 - Horizon: ``OBS_LEN`` + ``PRED_LEN`` = 8 + 12 steps at 2.5 Hz, i.e. 3.2 s observed and 4.8 s
   predicted (a window spans 7.6 s). This is not the nuScenes prediction challenge's 2 s / 6 s at
   2 Hz, so its leaderboard figures are not comparable.
@@ -26,13 +29,14 @@ Conversion:
 from __future__ import annotations
 
 from collections.abc import Collection
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fedvru.common.ethucy import windows_from_rows
-from fedvru.common.sdd import label_windows
+from fedvru.common.datasets import LabelledRows, TrackSplitProvider
 from fedvru.common.windows import FRAME_RATE_HZ, OBS_LEN, PRED_LEN, SceneWindow
 
 if TYPE_CHECKING:
@@ -53,6 +57,11 @@ INSTALL_HINT = (
 )
 _MICROSECONDS_PER_S = 1e6
 _GRID_TOLERANCE_S = 1e-6
+
+
+def vru_categories(with_cyclists: bool) -> tuple[str, ...]:
+    """The categories of pedestrians, and of ridden bicycles if asked."""
+    return (PEDESTRIAN_CATEGORY, BICYCLE_CATEGORY) if with_cyclists else (PEDESTRIAN_CATEGORY,)
 
 
 def _open_devkit(dataroot: Path, version: str) -> NuScenes:
@@ -136,14 +145,58 @@ def scene_rows(
     return np.concatenate(parts), labels_by_id
 
 
+@dataclass(frozen=True)
+class NuScenesScene:
+    """One scene's VRU tracks as a labelled recording (named by the scene) and the city it is from."""
+
+    location: str
+    recording: LabelledRows
+
+
+def read_nuscenes(
+    dataroot: str | Path, version: str = "v1.0-mini", categories: Collection[str] = DEFAULT_CATEGORIES
+) -> list[NuScenesScene]:
+    """Every scene of ``<dataroot>/<version>`` on the 2.5 Hz grid, in the table's order."""
+    _check_categories(categories)
+    nusc = _open_devkit(Path(dataroot), version)
+    scenes = []
+    for scene in nusc.scene:
+        rows, labels_by_id = scene_rows(nusc, scene, categories)
+        location = nusc.get("log", scene["log_token"])["location"]
+        scenes.append(NuScenesScene(location, LabelledRows(scene["name"], rows, labels_by_id)))
+    return scenes
+
+
 def load_nuscenes(
     dataroot: str | Path, version: str = "v1.0-mini", categories: Collection[str] = DEFAULT_CATEGORIES
 ) -> list[SceneWindow]:
     """Labelled 2.5 Hz windows of every scene of ``<dataroot>/<version>``, scene = its name."""
+    return [window for scene in read_nuscenes(dataroot, version, categories) for window in scene.recording.windows()]
+
+
+def split_tables_path(tables: str | Path) -> tuple[Path, str]:
+    """``(dataroot, version)`` of a tables folder ``<dataroot>/<version>`` such as ``/data/nuscenes/v1.0-mini``."""
+    path = Path(tables)
+    if not path.is_dir():
+        raise FileNotFoundError(f"nuScenes tables folder not found: {path} (give <dataroot>/<version>)")
+    return path.parent, path.name
+
+
+@lru_cache(maxsize=4)
+def _scene_recordings(tables: Path, categories: tuple[str, ...]) -> tuple[LabelledRows, ...]:
+    """The recordings of a tables folder, read once per process: an in-memory fleet's vehicles share them."""
+    dataroot, version = split_tables_path(tables)
+    return tuple(scene.recording for scene in read_nuscenes(dataroot, version, categories))
+
+
+def nuscenes_shard(
+    tables: str | Path, index: int, num_clients: int, categories: Collection[str] = DEFAULT_CATEGORIES
+) -> TrackSplitProvider:
+    """Client ``index`` of a fleet sharing a nuScenes tables folder: whole scenes round-robin, split by track."""
     _check_categories(categories)
-    nusc = _open_devkit(Path(dataroot), version)
-    windows: list[SceneWindow] = []
-    for scene in nusc.scene:
-        rows, labels_by_id = scene_rows(nusc, scene, categories)
-        windows.extend(label_windows(windows_from_rows(rows, scene["name"]), labels_by_id))
-    return windows
+    path = Path(tables)
+    split_tables_path(path)
+    kept = tuple(sorted(categories))
+    return TrackSplitProvider(
+        "nuscenes", f"nuScenes {path}", lambda: list(_scene_recordings(path, kept)), index, num_clients
+    )

@@ -9,28 +9,45 @@ Conversion, chosen to match the usual SDD practice:
   (14 690 of 15 085 in deathCircle/video2), and occluded boxes are still the annotator's position.
 - Resampled to 2.5 Hz by keeping frames with ``frame % 12 == 0`` (30 / 2.5 = 12); frame numbers
   stay those of the video, so the windows' frame step is 12.
-- Position = box bottom-centre ``((xmin + xmax) / 2, ymax)`` times the video's metres per pixel
-  from ``estimated_scales.yaml``. Image y points down; it is negated so the frame is right-handed
-  (x right, y up in ``reference.jpg``) like ETH/UCY's world frames: a mirrored frame would turn
-  keep-right into keep-left behaviour for a model trained across datasets.
+- Position = box centre ``((xmin + xmax) / 2, (ymin + ymax) / 2)`` times the video's metres per
+  pixel from ``estimated_scales.yaml``. The drone looks straight down, so the box is the agent's
+  footprint seen from above and its centre is where the agent stands (a bottom-centre, right for
+  an oblique camera, would move with the box's shape: a biker's box lengthens as it turns).
+  Image y points down; it is negated so the frame is right-handed (x right, y up in
+  ``reference.jpg``) like ETH/UCY's world frames: a mirrored frame would turn keep-right into
+  keep-left behaviour for a model trained across datasets.
 - The class label (Pedestrian, Biker, Skater, Cart, Car, Bus) is kept per track and carried into
-  each window's ``agent_labels``, so cyclists (Biker) stay distinguishable.
+  each window's ``agent_labels``, so cyclists (Biker) stay distinguishable. Vehicles and
+  benchmarks keep pedestrians only, as in ETH/UCY, unless asked for cyclists too
+  (:func:`vru_classes`).
+- A vehicle's share (:func:`sdd_shard`) is split by track, not by time: the videos here are
+  14-19 s excerpts, shorter than the two 7.6 s windows a time split needs.
 """
 
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from fedvru.common.datasets import SplitsOnceProvider, WindowSplits, require_windows, split_by_time
+from fedvru.common.datasets import (
+    LabelledRows,
+    TrackSplitProvider,
+    WindowSplits,
+    label_windows,
+    require_windows,
+    split_by_time,
+)
 from fedvru.common.ethucy import windows_from_rows
 from fedvru.common.windows import SceneWindow
 
 SDD_LABELS = ("Pedestrian", "Biker", "Skater", "Cart", "Car", "Bus")
+DEFAULT_CLASSES = ("Pedestrian",)
+CYCLIST_CLASSES = ("Biker",)
 SDD_FRAME_RATE_HZ = 30.0
 RESAMPLE_EVERY_FRAMES = 12  # 30 Hz / 2.5 Hz
 SCALES_FILE = "estimated_scales.yaml"
@@ -84,7 +101,7 @@ def _parse_line(fields: list[str], where: str) -> tuple[list[int], str]:
 
 
 def read_sdd_annotations(path: str | Path, metres_per_pixel: float) -> SddTracks:
-    """Read one ``annotations.txt``: drop lost boxes, keep every 12th frame, bottom-centres in metres.
+    """Read one ``annotations.txt``: drop lost boxes, keep every 12th frame, box centres in metres.
 
     Parsed line by line so a bad line is reported as ``file:line``; a track whose label changes
     is an error too, since each agent must have one class.
@@ -102,11 +119,11 @@ def read_sdd_annotations(path: str | Path, metres_per_pixel: float) -> SddTracks
             if not fields:
                 continue
             where = f"{file_path}:{line_number}"
-            (track_id, xmin, _, xmax, ymax, frame, lost, _, _), label = _parse_line(fields, where)
+            (track_id, xmin, ymin, xmax, ymax, frame, lost, _, _), label = _parse_line(fields, where)
             if labels_by_id.setdefault(track_id, label) != label:
                 raise SddError(f"{where}: track {track_id} is {label!r} here but {labels_by_id[track_id]!r} before")
             if lost == 0 and frame % RESAMPLE_EVERY_FRAMES == 0:
-                kept.append((frame, track_id, 0.5 * (xmin + xmax), float(ymax)))
+                kept.append((frame, track_id, 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)))
     rows = np.asarray(kept, dtype=np.float64).reshape(-1, 4)
     rows[:, 2] *= metres_per_pixel
     rows[:, 3] *= -metres_per_pixel
@@ -133,14 +150,6 @@ def sdd_scale(scales_yaml: str | Path, scene: str, video: str) -> float:
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
         raise SddError(f"{file_path}: {scene}/{video} has no positive 'scale' entry: {entry!r}")
     return float(scale)
-
-
-def label_windows(windows: list[SceneWindow], labels_by_id: Mapping[int, str]) -> list[SceneWindow]:
-    """The windows with ``agent_labels`` filled in from each agent's id."""
-    return [
-        replace(window, agent_labels=tuple(labels_by_id[int(agent_id)] for agent_id in window.agent_ids))
-        for window in windows
-    ]
 
 
 def labelled_time_splits(
@@ -174,26 +183,45 @@ def load_sdd_video(
     return label_windows(windows_from_rows(tracks.rows, sdd_scene_name(scene, video)), tracks.labels_by_id)
 
 
-class SddProvider(SplitsOnceProvider):
-    """One SDD video as a client's data, split by time 80/20; read on first use.
+def vru_classes(with_cyclists: bool) -> tuple[str, ...]:
+    """The SDD classes of pedestrians, and of cyclists (Biker) if asked."""
+    return DEFAULT_CLASSES + (CYCLIST_CLASSES if with_cyclists else ())
 
-    The split needs at least ``common.datasets.MIN_DURATION_S`` (40 s) of video for the test part
-    to hold a window.
-    """
 
-    def __init__(self, root: str | Path, scene: str, video: str, classes: Collection[str] | None = None) -> None:
-        self._root = Path(root)
-        self._scene = scene
-        self._video = video
-        self._classes = None if classes is None else tuple(classes)
-        sdd_scale(self._root / SCALES_FILE, scene, video)  # fail at construction on a bad scene/video
+def sdd_videos(root: str | Path) -> list[tuple[str, str]]:
+    """The ``(scene, video)`` pairs under ``root`` that have annotations, sorted; an error if none."""
+    sdd_root = Path(root)
+    if not (sdd_root / SCALES_FILE).is_file():
+        raise FileNotFoundError(f"SDD root {sdd_root} has no {SCALES_FILE} (give the folder holding it)")
+    videos = sorted((path.parent.parent.name, path.parent.name) for path in sdd_root.glob(f"*/*/{ANNOTATIONS_FILE}"))
+    if not videos:
+        raise FileNotFoundError(f"no <scene>/<video>/{ANNOTATIONS_FILE} under {sdd_root}")
+    return videos
 
-    @property
-    def domain(self) -> str:
-        return f"sdd-{self._scene}"
 
-    def _compute_splits(self) -> WindowSplits:
-        tracks = read_sdd_video(self._root, self._scene, self._video, self._classes)
-        return labelled_time_splits(
-            tracks.rows, sdd_scene_name(self._scene, self._video), tracks.labels_by_id, f"SDD {self._scene}/{self._video}"
-        )
+def sdd_recording(root: str | Path, scene: str, video: str, classes: Collection[str] | None = DEFAULT_CLASSES) -> LabelledRows:
+    """One video's tracks of ``classes`` as a labelled recording named by :func:`sdd_scene_name`."""
+    tracks = read_sdd_video(root, scene, video, classes)
+    return LabelledRows(sdd_scene_name(scene, video), tracks.rows, tracks.labels_by_id)
+
+
+@lru_cache(maxsize=8)
+def _sdd_recordings(root: Path, classes: tuple[str, ...]) -> tuple[LabelledRows, ...]:
+    """Every video's recording, read once per process: an in-memory fleet's vehicles share them."""
+    return tuple(sdd_recording(root, scene, video, classes) for scene, video in sdd_videos(root))
+
+
+def sdd_shard(
+    root: str | Path, index: int, num_clients: int, classes: Collection[str] = DEFAULT_CLASSES
+) -> TrackSplitProvider:
+    """Client ``index`` of a fleet sharing an SDD root: whole videos round-robin, split by track."""
+    sdd_root = Path(root)
+    kept = tuple(sorted(classes))
+    unknown = sorted(set(kept) - set(SDD_LABELS))
+    if unknown or not kept:
+        raise SddError(f"unknown SDD classes {unknown}; choose from {list(SDD_LABELS)}")
+    for scene, video in sdd_videos(sdd_root):
+        sdd_scale(sdd_root / SCALES_FILE, scene, video)  # fail at construction on a video without a scale
+    return TrackSplitProvider(
+        "sdd", f"SDD {sdd_root} ({', '.join(kept)})", lambda: list(_sdd_recordings(sdd_root, kept)), index, num_clients
+    )

@@ -12,7 +12,9 @@ window) at every step, so they share :class:`GaussianLstm` and differ in the poo
 
 ``cv`` (:class:`ConstantVelocity`) is the parameter-free baseline that outperforms them on
 ETH/UCY (Schöller et al., "What the Constant Velocity Model Can Teach Us About Pedestrian Motion
-Prediction", RA-L 2020).
+Prediction", RA-L 2020). ``slstm-residual-cv`` (:class:`ResidualSocialLstm`) is the Social-LSTM
+built to improve on it: the same cell and social tensor, predicting the correction to constant
+velocity in each agent's heading frame and trained on the displacement error of its mean rollout.
 
 Pooling is vectorised over every agent of a batch: the neighbour pairs are listed once per batch,
 and each step assigns all pairs to cells and scatter-adds them in one ``index_add``.
@@ -101,6 +103,36 @@ def neighbour_pairs(window_index: Tensor) -> Tensor:
     return torch.stack(torch.nonzero(same_window, as_tuple=True))
 
 
+# Below one centimetre per step (2.5 cm/s) a last step is noise, not a heading: such agents keep the world axes.
+HEADING_MIN_STEP_M = 0.01
+
+
+def heading_rotations(observed_m: Tensor) -> Tensor:
+    """``(A, 2, 2)`` rotations ``R`` taking each agent's heading frame to the world: ``R e_x`` is along its last step.
+
+    The heading frame makes a forecaster invariant to the direction of travel, so it learns one
+    "walking forwards" instead of every compass direction (as e.g. Trajectron++ and SR-LSTM
+    preprocess). Agents whose last step is shorter than :data:`HEADING_MIN_STEP_M` get the identity.
+    """
+    step_m = (observed_m[:, -1] - observed_m[:, -2]).detach()
+    length_m = step_m.norm(dim=-1, keepdim=True)
+    direction = torch.where(
+        length_m > HEADING_MIN_STEP_M, step_m / length_m.clamp_min(HEADING_MIN_STEP_M), step_m.new_tensor([1.0, 0.0])
+    )
+    cos, sin = direction.unbind(-1)
+    return torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+
+
+def to_heading_frame(vectors_m: Tensor, rotation: Tensor) -> Tensor:
+    """World vectors ``(A, ..., 2)`` in each agent's heading frame: ``R^T v`` with ``rotation`` (A, 2, 2)."""
+    return torch.einsum("aji,a...j->a...i", rotation, vectors_m)
+
+
+def from_heading_frame(vectors_m: Tensor, rotation: Tensor) -> Tensor:
+    """Heading-frame vectors ``(A, ..., 2)`` back in the world: ``R v``."""
+    return torch.einsum("aij,a...j->a...i", rotation, vectors_m)
+
+
 class GridPooling(nn.Module):
     """What an agent sees of its neighbours: a ``grid_size``² grid, side ``neighborhood_m``, centred on it.
 
@@ -125,17 +157,25 @@ class GridPooling(nn.Module):
     def pooled_dim(self, hidden_dim: int) -> int:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor) -> Tensor:  # pragma: no cover - abstract
-        """``(A, pooled_dim)`` grid of every agent at ``positions_m`` (A, 2), from neighbours' ``hidden`` (A, H)."""
+    def pool(
+        self, hidden: Tensor, pairs: Tensor, positions_m: Tensor, rotation: Tensor | None = None
+    ) -> Tensor:  # pragma: no cover - abstract
+        """``(A, pooled_dim)`` grid of every agent at ``positions_m`` (A, 2), from neighbours' ``hidden`` (A, H).
+
+        ``rotation`` (A, 2, 2), if given, turns each agent's grid with its heading frame (see
+        :func:`heading_rotations`); without it grids are aligned with the world axes.
+        """
         raise NotImplementedError
 
-    def forward(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor) -> Tensor:
-        return self.embedding(self.pool(hidden, pairs, positions_m))
+    def forward(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor, rotation: Tensor | None = None) -> Tensor:
+        return self.embedding(self.pool(hidden, pairs, positions_m, rotation))
 
-    def assign(self, pairs: Tensor, positions_m: Tensor) -> tuple[Tensor, Tensor]:
+    def assign(self, pairs: Tensor, positions_m: Tensor, rotation: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """For the pairs whose neighbour lies in the agent's grid: flat ``agent * G² + cell`` and the neighbour."""
         agent, neighbour = pairs
         offset_m = positions_m[neighbour] - positions_m[agent]
+        if rotation is not None:
+            offset_m = to_heading_frame(offset_m, rotation[agent])
         cell_m = self.neighborhood_m / self.grid_size
         cell_xy = torch.floor((offset_m + self.neighborhood_m / 2) / cell_m)
         inside = ((cell_xy >= 0) & (cell_xy < self.grid_size)).all(-1)
@@ -150,8 +190,8 @@ class SocialPooling(GridPooling):
     def pooled_dim(self, hidden_dim: int) -> int:
         return self.num_cells * hidden_dim
 
-    def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor) -> Tensor:
-        target, neighbour = self.assign(pairs, positions_m)
+    def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor, rotation: Tensor | None = None) -> Tensor:
+        target, neighbour = self.assign(pairs, positions_m, rotation)
         num_agents, hidden_dim = hidden.shape
         pooled = hidden.new_zeros(num_agents * self.num_cells, hidden_dim).index_add_(0, target, hidden[neighbour])
         return pooled.reshape(num_agents, self.num_cells * hidden_dim)
@@ -163,8 +203,8 @@ class OccupancyPooling(GridPooling):
     def pooled_dim(self, hidden_dim: int) -> int:
         return self.num_cells
 
-    def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor) -> Tensor:
-        target, _ = self.assign(pairs, positions_m)
+    def pool(self, hidden: Tensor, pairs: Tensor, positions_m: Tensor, rotation: Tensor | None = None) -> Tensor:
+        target, _ = self.assign(pairs, positions_m, rotation)
         num_agents = hidden.shape[0]
         counts = torch.bincount(target, minlength=num_agents * self.num_cells)
         return counts.to(hidden.dtype).reshape(num_agents, self.num_cells)
@@ -368,6 +408,130 @@ class ConstantVelocity(TrajectoryModel):
         velocity_m = last_m - batch.observed_m[:, -2:-1]
         steps = torch.arange(1, PRED_LEN + 1, dtype=last_m.dtype)[None, :, None]
         return last_m + steps * velocity_m
+
+
+# Initial spread of the residual head's Gaussian over a step (log metres): a few centimetres per 0.4 s.
+INITIAL_LOG_SIGMA_M = math.log(0.05)
+
+
+@register_model("slstm-residual-cv")
+class ResidualSocialLstm(TrajectoryModel):
+    """Social-LSTM predicting the correction to constant velocity, in each agent's heading frame.
+
+    The LSTM and social pooling are those of Alahi et al. (CVPR 2016): a shared LSTMCell reads each
+    agent's embedded step and the embedded social tensor of its neighbours' hidden states, and a
+    Gaussian head gives the next step. Three changes start it from constant velocity, which the
+    plain model does not reach on ETH/UCY (Schöller et al., RA-L 2020), and aim it at the metric:
+
+    * the head's mean is a residual added to the last observed step, and the head starts at zero,
+      so an untrained model *is* constant velocity and training only learns departures from it;
+    * steps and the pooling grid are in the agent's heading frame (:func:`heading_rotations`);
+    * the mean rollout (each mean fed back, as at test time) is trained on its average Euclidean
+      displacement error, the deterministic ADE itself, instead of the teacher-forced NLL; the
+      Gaussian's scale and correlation are fitted by ``nll_weight`` times the NLL of the true steps
+      with the mean held fixed, so that :meth:`sample` (best-of-K) draws around the trained mean.
+
+    ``augment`` mirrors and rotates training windows (:func:`rotate_and_mirror`, seeded by ``seed``);
+    in the heading frame only the mirroring changes what the model sees.
+    """
+
+    def __init__(
+        self,
+        *,
+        embedding_dim: int = 64,
+        hidden_dim: int = 128,
+        grid_size: int = 4,
+        neighborhood_m: float = 2.0,
+        nll_weight: float = 0.01,
+        augment: bool = True,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if nll_weight < 0:
+            raise ValueError(f"nll_weight must be >= 0, got {nll_weight}")
+        self.hidden_dim = hidden_dim
+        self.nll_weight = nll_weight
+        self.augment = augment
+        self.pooling = SocialPooling(
+            grid_size=grid_size, neighborhood_m=neighborhood_m, hidden_dim=hidden_dim, embedding_dim=embedding_dim
+        )
+        self.input_embedding = nn.Sequential(nn.Linear(2, embedding_dim), nn.ReLU())
+        self.cell = nn.LSTMCell(2 * embedding_dim, hidden_dim)
+        self.head = nn.Linear(hidden_dim, GAUSSIAN_PARAMS)
+        with torch.no_grad():
+            self.head.weight.zero_()
+            self.head.bias.copy_(torch.tensor([0.0, 0.0, INITIAL_LOG_SIGMA_M, INITIAL_LOG_SIGMA_M, 0.0]))
+        self.augment_generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, batch: TrajectoryBatch) -> Tensor:
+        """Deterministic forecast: the mean of each step's Gaussian is fed back."""
+        rotation = heading_rotations(batch.observed_m)
+        _, steps_m = self._unroll(batch.observed_m, neighbour_pairs(batch.window_index), rotation, lambda g: g.mean)
+        return _track_from_steps(batch.observed_m[:, -1], steps_m, rotation)
+
+    def loss(self, batch: TrajectoryBatch) -> Tensor:
+        """ADE (m) of the mean rollout plus ``nll_weight`` times the NLL (nats per step) of the true steps.
+
+        The NLL sees the mean detached: it fits the spread only, the displacement term the mean.
+        """
+        observed_m, future_m = batch.observed_m, batch.future_m
+        if self.training and self.augment:
+            positions_m = torch.cat([observed_m, future_m], 1)
+            positions_m = rotate_and_mirror(positions_m, batch.window_index, self.augment_generator)
+            observed_m, future_m = positions_m[:, :OBS_LEN], positions_m[:, OBS_LEN:]
+        rotation = heading_rotations(observed_m)
+        gaussians, steps_m = self._unroll(observed_m, neighbour_pairs(batch.window_index), rotation, lambda g: g.mean)
+        true_steps_m = to_heading_frame(torch.cat([observed_m[:, -1:], future_m], 1).diff(dim=1), rotation)
+        displacement_m = (steps_m.cumsum(1) - true_steps_m.cumsum(1)).norm(dim=-1).mean()
+        if self.nll_weight == 0:
+            return displacement_m
+        spread = BivariateGaussian(gaussians.mean.detach(), gaussians.log_sigma, gaussians.correlation_logit)
+        return displacement_m - self.nll_weight * spread.log_prob(true_steps_m).mean()
+
+    def sample(self, batch: TrajectoryBatch, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        """``(num_samples, A, PRED_LEN, 2)`` joint scene rollouts drawing every step from its Gaussian."""
+        num_agents = batch.num_agents
+        pairs = neighbour_pairs(batch.window_index)
+        copy_offsets = torch.arange(num_samples)[:, None, None] * num_agents
+        tiled_pairs = (pairs[None] + copy_offsets).transpose(0, 1).reshape(2, -1)
+        observed_m = batch.observed_m.repeat(num_samples, 1, 1)
+        rotation = heading_rotations(observed_m)
+        with torch.no_grad():
+            _, steps_m = self._unroll(observed_m, tiled_pairs, rotation, lambda g: g.sample(generator))
+        return _track_from_steps(observed_m[:, -1], steps_m, rotation).reshape(num_samples, num_agents, PRED_LEN, 2)
+
+    def _unroll(
+        self, observed_m: Tensor, pairs: Tensor, rotation: Tensor, draw: Draw
+    ) -> tuple[BivariateGaussian, Tensor]:
+        """Read the ``OBS_LEN - 1`` observed steps, then roll out ``PRED_LEN`` steps chosen by ``draw``.
+
+        Returns each predicted step's Gaussian and the drawn steps ``(A, PRED_LEN, 2)``, both in the
+        heading frame; the pooling reads every agent at its (observed or drawn) position.
+        """
+        observed_steps_m = to_heading_frame(observed_m.diff(dim=1), rotation)
+        constant_step_m = observed_steps_m[:, -1]
+        hidden = cell = observed_m.new_zeros(observed_m.shape[0], self.hidden_dim)
+        raw_steps: list[Tensor] = []
+        drawn_steps_m: list[Tensor] = []
+        for index in range(OBS_LEN + PRED_LEN - 2):
+            if index < OBS_LEN - 1:
+                step_m, position_m = observed_steps_m[:, index], observed_m[:, index + 1]
+            else:
+                step_m = drawn_steps_m[-1]
+                position_m = position_m + from_heading_frame(step_m, rotation)
+            inputs = torch.cat([self.input_embedding(step_m), self.pooling(hidden, pairs, position_m, rotation)], -1)
+            hidden, cell = self.cell(inputs, (hidden, cell))
+            if index >= OBS_LEN - 2:
+                raw = self.head(hidden)
+                raw = torch.cat([constant_step_m + raw[:, :2], raw[:, 2:]], -1)
+                raw_steps.append(raw)
+                drawn_steps_m.append(draw(BivariateGaussian.from_raw(raw)))
+        return BivariateGaussian.from_raw(torch.stack(raw_steps, 1)), torch.stack(drawn_steps_m, 1)
+
+
+def _track_from_steps(last_m: Tensor, steps_m: Tensor, rotation: Tensor) -> Tensor:
+    """Absolute ``(A, PRED_LEN, 2)`` positions from the last observed ones and heading-frame steps."""
+    return last_m[:, None] + from_heading_frame(steps_m, rotation).cumsum(1)
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,10 @@
 """Local training and evaluation, shared by the vehicle client and in-process benchmarks.
 
 Each vehicle minimises the FedProx objective (Li et al., "Federated Optimization in Heterogeneous
-Networks", MLSys 2020) ``loss + mu/2 * ||w - w_global||^2`` with Adam, starting from the received
-global weights; ``mu = 0`` is plain FedAvg local training (McMahan et al., AISTATS 2017). A time
-budget lets slow vehicles return partial work instead of becoming stragglers, as FedProx allows.
+Networks", MLSys 2020) ``loss + mu/2 * ||w - w_global||^2`` with Adam (or SGD, RMSprop, as the
+server says), starting from the received global weights; ``mu = 0`` is plain FedAvg local
+training (McMahan et al., AISTATS 2017). A time budget lets slow vehicles return partial work
+instead of becoming stragglers, as FedProx allows.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -21,6 +23,14 @@ from torch import Tensor, nn
 from fedvru.common.metrics import displacement_errors
 from fedvru.common.models import TrajectoryBatch, TrajectoryModel, collate_windows
 from fedvru.common.windows import SceneWindow
+
+ClientOptimizerName = Literal["sgd", "adam", "rmsprop"]
+OptimizerStatePolicy = Literal["reset", "keep"]  # a fresh local optimiser every round, or the last round's buffers
+CLIENT_OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
+    "adam": torch.optim.Adam,
+    "sgd": torch.optim.SGD,  # plain: no momentum, no weight decay
+    "rmsprop": torch.optim.RMSprop,
+}
 
 
 @dataclass(frozen=True)
@@ -35,8 +45,11 @@ class LocalTrainingConfig:
     grad_clip_norm: float | None = 1.0
     seed: int = 0
     slowdown: float = 1.0  # simulated slower hardware: sleep (slowdown - 1) x step time after each step
+    optimizer: ClientOptimizerName = "adam"
 
     def __post_init__(self) -> None:
+        if self.optimizer not in CLIENT_OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {', '.join(CLIENT_OPTIMIZERS)}, got {self.optimizer!r}")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs} and {self.batch_size}")
         if self.learning_rate <= 0 or self.proximal_mu < 0 or self.slowdown < 1:
@@ -44,6 +57,35 @@ class LocalTrainingConfig:
                 "need learning_rate > 0, proximal_mu >= 0 and slowdown >= 1, got "
                 f"{self.learning_rate}, {self.proximal_mu} and {self.slowdown}"
             )
+
+
+@dataclass
+class OptimizerMemory:
+    """A vehicle's local optimiser buffers (Adam's moments, RMSprop's square averages) kept between rounds.
+
+    What ``client_optimizer_state = "keep"`` keeps: held in the vehicle's memory only, never sent
+    and never written to disk, so it is lost when the vehicle restarts. Buffers of another
+    optimiser or of other parameter shapes are not reused: training then starts afresh.
+    """
+
+    optimizer: ClientOptimizerName | None = None
+    parameter_shapes: tuple[tuple[int, ...], ...] = ()
+    state: dict[str, Any] | None = None
+
+    def restore(self, optimizer: torch.optim.Optimizer, name: ClientOptimizerName, learning_rate: float) -> None:
+        """Load the kept buffers into ``optimizer`` if they are ``name``'s for its parameters, at this round's rate."""
+        if self.state is None or self.optimizer != name or self.parameter_shapes != _shapes(optimizer):
+            return
+        optimizer.load_state_dict(copy.deepcopy(self.state))  # a copy: an undone step must leave the kept buffers as they were
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate  # the saved groups carry the last round's (scheduled) rate
+
+    def keep(self, optimizer: torch.optim.Optimizer, name: ClientOptimizerName) -> None:
+        self.optimizer, self.parameter_shapes, self.state = name, _shapes(optimizer), optimizer.state_dict()
+
+
+def _shapes(optimizer: torch.optim.Optimizer) -> tuple[tuple[int, ...], ...]:
+    return tuple(tuple(param.shape) for group in optimizer.param_groups for param in group["params"])
 
 
 @dataclass(frozen=True)
@@ -97,13 +139,16 @@ def train_local(
     windows: Sequence[SceneWindow],
     config: LocalTrainingConfig,
     on_epoch_end: Callable[[int], None] | None = None,
+    optimizer_memory: OptimizerMemory | None = None,
 ) -> LocalTrainingResult:
     """Train ``model`` in place on ``windows``, starting from its current (global) weights.
 
-    Adam starts afresh every call (optimiser state is not federated). Windows are reshuffled every
-    epoch by a NumPy generator seeded with ``config.seed`` (the process RNGs are untouched). Before
-    each step, training stops if the elapsed time plus the mean step time so far would exceed the
-    budget; the first step, having no estimate, is undone if it overruns the budget, so a budget
+    The optimiser (``config.optimizer``) starts afresh, or from the buffers ``optimizer_memory``
+    kept from the vehicle's last round, which then keeps this round's (optimiser state is never
+    federated). ``local_steps`` counts the optimiser steps actually run. Windows are reshuffled
+    every epoch by a NumPy generator seeded with ``config.seed`` (the process RNGs are untouched).
+    Before each step, training stops if the elapsed time plus the mean step time so far would exceed
+    the budget; the first step, having no estimate, is undone if it overruns the budget, so a budget
     too short for one step yields ``local_steps == 0``. The budget and ``duration_s`` cover the
     training loop, not the setup: a process's first Adam construction imports ``torch._dynamo``
     (over a second), which must not eat a vehicle's first round. ``on_epoch_end(epoch)`` is called
@@ -114,7 +159,9 @@ def train_local(
     global_params = snapshot_parameters(model)
     initial_state = copy.deepcopy(model.state_dict())
     trainable = [param for param in model.parameters() if param.requires_grad]
-    optimizer = torch.optim.Adam(trainable, lr=config.learning_rate)
+    optimizer = _build_optimizer(config.optimizer, trainable, config.learning_rate)
+    if optimizer_memory is not None:
+        optimizer_memory.restore(optimizer, config.optimizer, config.learning_rate)
     started_s = time.perf_counter()
     rng = np.random.default_rng(config.seed)
     orders = (rng.permutation(len(windows)) for _ in range(config.epochs))
@@ -150,6 +197,8 @@ def train_local(
         if on_epoch_end is not None and len(losses) % steps_per_epoch == 0:
             on_epoch_end(len(losses) // steps_per_epoch)
     model.train(was_training)
+    if optimizer_memory is not None and losses:
+        optimizer_memory.keep(optimizer, config.optimizer)
     return LocalTrainingResult(
         num_examples=sum(window.num_agents for window in windows),
         local_steps=len(losses),
@@ -160,6 +209,10 @@ def train_local(
     )
 
 
+def _build_optimizer(name: ClientOptimizerName, parameters: Iterable[nn.Parameter], learning_rate: float) -> torch.optim.Optimizer:
+    return CLIENT_OPTIMIZERS[name](parameters, lr=learning_rate)
+
+
 def _fedprox_step(
     model: TrajectoryModel,
     batch: TrajectoryBatch,
@@ -167,7 +220,7 @@ def _fedprox_step(
     global_params: Mapping[str, Tensor],
     config: LocalTrainingConfig,
 ) -> float:
-    """One Adam step on the FedProx objective; returns the task loss (without the proximal term)."""
+    """One optimiser step on the FedProx objective; returns the task loss (without the proximal term)."""
     optimizer.zero_grad(set_to_none=True)
     task_loss = model.loss(batch)
     objective = task_loss
@@ -224,7 +277,12 @@ class LocalUpdate:
 
 
 def compute_update(
-    model: TrajectoryModel, windows: Sequence[SceneWindow], config: LocalTrainingConfig, *, send_delta: bool = True
+    model: TrajectoryModel,
+    windows: Sequence[SceneWindow],
+    config: LocalTrainingConfig,
+    *,
+    send_delta: bool = True,
+    optimizer_memory: OptimizerMemory | None = None,
 ) -> LocalUpdate:
     """Train from the model's current (global) weights and return the delta (or the full weights).
 
@@ -232,7 +290,7 @@ def compute_update(
     send exactly the same thing for the same inputs.
     """
     base = {name: tensor.detach().clone() for name, tensor in model.state_dict().items()}
-    result = train_local(model, windows, config)
+    result = train_local(model, windows, config, optimizer_memory=optimizer_memory)
     new = {name: tensor.detach() for name, tensor in model.state_dict().items()}
     tensors = {name: new[name] - base[name] for name in new} if send_delta else new
     return LocalUpdate(tensors=tensors, is_delta=send_delta, result=result)

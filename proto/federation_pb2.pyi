@@ -13,9 +13,20 @@ class TaskKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     TASK_KIND_UNSPECIFIED: _ClassVar[TaskKind]
     TASK_KIND_FIT: _ClassVar[TaskKind]
     TASK_KIND_EVALUATE: _ClassVar[TaskKind]
+
+class ClientOptimizer(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CLIENT_OPTIMIZER_UNSPECIFIED: _ClassVar[ClientOptimizer]
+    CLIENT_OPTIMIZER_ADAM: _ClassVar[ClientOptimizer]
+    CLIENT_OPTIMIZER_SGD: _ClassVar[ClientOptimizer]
+    CLIENT_OPTIMIZER_RMSPROP: _ClassVar[ClientOptimizer]
 TASK_KIND_UNSPECIFIED: TaskKind
 TASK_KIND_FIT: TaskKind
 TASK_KIND_EVALUATE: TaskKind
+CLIENT_OPTIMIZER_UNSPECIFIED: ClientOptimizer
+CLIENT_OPTIMIZER_ADAM: ClientOptimizer
+CLIENT_OPTIMIZER_SGD: ClientOptimizer
+CLIENT_OPTIMIZER_RMSPROP: ClientOptimizer
 
 class RegisterRequest(_message.Message):
     __slots__ = ("client_id", "num_train_examples", "num_test_examples", "domain", "supported_encodings")
@@ -68,7 +79,7 @@ class PullTaskRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ..., max_wait_ms: _Optional[int] = ...) -> None: ...
 
 class RoundConfig(_message.Message):
-    __slots__ = ("proximal_mu", "local_epochs", "batch_size", "learning_rate", "update_encoding", "topk_fraction", "update_kind")
+    __slots__ = ("proximal_mu", "local_epochs", "batch_size", "learning_rate", "update_encoding", "topk_fraction", "update_kind", "client_optimizer", "keep_client_optimizer_state", "topk_error_feedback", "dp_clip_norm", "dp_noise_stddev")
     PROXIMAL_MU_FIELD_NUMBER: _ClassVar[int]
     LOCAL_EPOCHS_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -76,6 +87,11 @@ class RoundConfig(_message.Message):
     UPDATE_ENCODING_FIELD_NUMBER: _ClassVar[int]
     TOPK_FRACTION_FIELD_NUMBER: _ClassVar[int]
     UPDATE_KIND_FIELD_NUMBER: _ClassVar[int]
+    CLIENT_OPTIMIZER_FIELD_NUMBER: _ClassVar[int]
+    KEEP_CLIENT_OPTIMIZER_STATE_FIELD_NUMBER: _ClassVar[int]
+    TOPK_ERROR_FEEDBACK_FIELD_NUMBER: _ClassVar[int]
+    DP_CLIP_NORM_FIELD_NUMBER: _ClassVar[int]
+    DP_NOISE_STDDEV_FIELD_NUMBER: _ClassVar[int]
     proximal_mu: float
     local_epochs: int
     batch_size: int
@@ -83,7 +99,12 @@ class RoundConfig(_message.Message):
     update_encoding: _tensor_pb2.Encoding
     topk_fraction: float
     update_kind: _tensor_pb2.UpdateKind
-    def __init__(self, proximal_mu: _Optional[float] = ..., local_epochs: _Optional[int] = ..., batch_size: _Optional[int] = ..., learning_rate: _Optional[float] = ..., update_encoding: _Optional[_Union[_tensor_pb2.Encoding, str]] = ..., topk_fraction: _Optional[float] = ..., update_kind: _Optional[_Union[_tensor_pb2.UpdateKind, str]] = ...) -> None: ...
+    client_optimizer: ClientOptimizer
+    keep_client_optimizer_state: bool
+    topk_error_feedback: bool
+    dp_clip_norm: float
+    dp_noise_stddev: float
+    def __init__(self, proximal_mu: _Optional[float] = ..., local_epochs: _Optional[int] = ..., batch_size: _Optional[int] = ..., learning_rate: _Optional[float] = ..., update_encoding: _Optional[_Union[_tensor_pb2.Encoding, str]] = ..., topk_fraction: _Optional[float] = ..., update_kind: _Optional[_Union[_tensor_pb2.UpdateKind, str]] = ..., client_optimizer: _Optional[_Union[ClientOptimizer, str]] = ..., keep_client_optimizer_state: _Optional[bool] = ..., topk_error_feedback: _Optional[bool] = ..., dp_clip_norm: _Optional[float] = ..., dp_noise_stddev: _Optional[float] = ...) -> None: ...
 
 class Task(_message.Message):
     __slots__ = ("task_id", "kind", "round", "model_version", "model_sha256", "config", "deadline_in_ms")

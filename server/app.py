@@ -40,7 +40,7 @@ from fedvru.server.config import ServerConfig
 from fedvru.server.driver import RoundDriver
 from fedvru.server.service import FederationService
 from fedvru.server.store import StateStore
-from fedvru.server.strategy import ClientFitSettings, build_strategy
+from fedvru.server.strategy import ClientFitSettings, LearningRateSchedule, build_strategy
 from fedvru.server.telemetry import ServerTelemetry
 from fedvru.server.transport import FederationServicer, MalformedRequestInterceptor
 
@@ -59,6 +59,15 @@ def fit_settings(config: ServerConfig) -> ClientFitSettings:
         update_encoding=config.update_encoding,
         topk_fraction=config.topk_fraction,
         update_kind=config.update_kind,
+        client_optimizer=config.client_optimizer,
+        client_optimizer_state=config.client_optimizer_state,
+        topk_error_feedback=config.topk_error_feedback,
+    )
+
+
+def lr_schedule(config: ServerConfig) -> LearningRateSchedule:
+    return LearningRateSchedule(
+        config.lr_schedule, config.num_rounds, config.lr_min_fraction, config.lr_step_rounds, config.lr_step_gamma
     )
 
 
@@ -86,6 +95,8 @@ def create_service(
     strategy = build_strategy(
         config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum, config.eval_every,
         trim_fraction=config.trim_fraction, krum_byzantine=config.krum_byzantine, krum_select=config.krum_select,
+        server_optimizer=config.server_optimizer, server_beta1=config.server_beta1, server_beta2=config.server_beta2,
+        server_tau=config.server_tau, lr_schedule=lr_schedule(config),
     )
     return FederationService(config, store, strategy, telemetry)
 

@@ -10,8 +10,11 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import reconnect_window_s
+from fedvru.common.training import ClientOptimizerName, OptimizerStatePolicy
 
 EncodingName = Literal["raw", "fp16", "int8", "topk"]
+LrScheduleName = Literal["constant", "cosine", "step"]
+DpMode = Literal["central", "distributed"]
 
 
 @dataclass(frozen=True)
@@ -24,7 +27,9 @@ class ServerConfig:
     seed: int = setting(0, "seed of client sampling and of the initial model")
     model: str = setting("lstm-ed", "registry name of the trajectory model")
     model_hparams_json: str = setting("{}", "model hyper-parameters as a JSON object")
-    strategy: Literal["fedavg", "fedprox", "median", "trimmed-mean", "krum"] = setting("fedprox", "aggregation strategy")
+    strategy: Literal["fedavg", "fedprox", "median", "trimmed-mean", "krum", "fednova"] = setting(
+        "fedprox", "aggregation strategy (fednova: per-step normalised mean of Wang et al. 2020, needs local_steps)"
+    )
     proximal_mu: float = setting(0.01, "FedProx proximal coefficient mu sent to clients (fedprox only)")
     trim_fraction: float = setting(
         0.1,
@@ -37,11 +42,38 @@ class ServerConfig:
     krum_select: int = setting(1, "krum: number m of best-scored updates averaged (Multi-Krum); 1 is Krum")
     server_learning_rate: float = setting(1.0, "step size applied to the averaged delta")
     server_momentum: float = setting(0.0, "server momentum on the averaged delta (FedAvgM); 0 disables")
+    server_optimizer: Literal["sgd", "adam", "yogi", "adagrad"] = setting(
+        "sgd",
+        "server step along the aggregate delta: sgd (FedAvgM with server_momentum) or FedAdam / FedYogi / FedAdagrad "
+        "(Reddi et al. 2021; server_learning_rate is then about the step of each coordinate and needs tuning)",
+    )
+    server_beta1: float = setting(0.9, "adam, yogi, adagrad: decay of the first moment m of the aggregate delta")
+    server_beta2: float = setting(0.99, "adam, yogi: decay of the second moment v of the aggregate delta")
+    server_tau: float = setting(1e-3, "adam, yogi, adagrad: adaptivity tau in m / (sqrt(v) + tau); v starts at tau^2")
     local_epochs: int = setting(1, "local epochs per fit task")
     batch_size: int = setting(16, "windows per local training batch")
-    learning_rate: float = setting(1e-3, "client learning rate")
+    learning_rate: float = setting(1e-3, "client learning rate (of round 1 under lr_schedule)")
+    lr_schedule: LrScheduleName = setting(
+        "constant",
+        "client learning rate over rounds: constant, cosine (to learning_rate*lr_min_fraction in the last round) "
+        "or step (times lr_step_gamma every lr_step_rounds rounds)",
+    )
+    lr_min_fraction: float = setting(0.1, "cosine: the last round's learning rate as a fraction of learning_rate")
+    lr_step_rounds: int = setting(10, "step: rounds between two decays of the client learning rate")
+    lr_step_gamma: float = setting(0.5, "step: factor in (0, 1] applied to the client learning rate at each decay")
+    client_optimizer: ClientOptimizerName = setting("adam", "optimiser of local training: adam, sgd (plain) or rmsprop")
+    client_optimizer_state: OptimizerStatePolicy = setting(
+        "reset",
+        "reset: a fresh client optimiser every round; keep: a vehicle keeps its optimiser's moment buffers between "
+        "rounds, in its memory only (never sent, lost when it restarts)",
+    )
     update_encoding: EncodingName = setting("raw", "encoding clients use for their update")
     topk_fraction: float = setting(0.01, "fraction of values a top-k sparse update keeps per tensor")
+    topk_error_feedback: bool = setting(
+        True,
+        "topk deltas: each vehicle adds what top-k left out of its last delta to its next one (error feedback, "
+        "Stich et al. 2018); the residual stays on the vehicle",
+    )
     update_kind: Literal["delta", "full"] = setting("delta", "clients send weight deltas or full weights")
     min_available_clients: int = setting(2, "connected clients needed before a round starts")
     min_available_timeout_s: float = setting(60.0, "how long one wait for available clients lasts before it is counted and retried")
@@ -86,6 +118,27 @@ class ServerConfig:
         None, "file of 'vehicle_id sha256-hex-of-token [revoked]' lines; vehicles send 'authorization: Bearer <token>'"
     )
     insecure: bool = setting(False, "explicitly allow plaintext gRPC and unauthenticated vehicles (loopback tests only)")
+    dp_noise_multiplier: float = setting(
+        0.0,
+        "client-level differential privacy (DP-FedAvg, McMahan et al. 2018): noise multiplier z, Gaussian noise of "
+        "std z*dp_clip_norm on the sum of clipped updates; 0 turns DP off. Needs fedavg or fedprox, delta updates, "
+        "over_selection 1; vehicles are then Poisson-sampled with rate fraction_fit",
+    )
+    dp_clip_norm: float = setting(1.0, "DP: L2 norm C every update is clipped to (on the vehicle and again on the server)")
+    dp_delta: float = setting(1e-5, "DP: the delta of the reported (epsilon, delta) guarantee")
+    dp_target_epsilon: float | None = setting(
+        None, "DP: privacy budget; the server opens no round whose epsilon would exceed it and finishes the federation"
+    )
+    dp_mode: DpMode = setting(
+        "central",
+        "DP: central (the trusted server clips again and adds the noise) or distributed (each sampled vehicle adds "
+        "noise of std z*C/sqrt(min_fit_results) to its clipped update; the server sees only noised updates)",
+    )
+    dp_adaptive_clipping: bool = setting(
+        False, "DP, central mode: adapt C each round towards the dp_clip_target_quantile of update norms (Andrew et al. 2021)"
+    )
+    dp_clip_target_quantile: float = setting(0.5, "adaptive clipping: target fraction gamma of updates with norm <= C")
+    dp_clip_learning_rate: float = setting(0.2, "adaptive clipping: eta_C in C <- C*exp(-eta_C*(b - gamma))")
 
     def __post_init__(self) -> None:
         require(self.num_rounds >= 0, "num_rounds must be >= 0")
@@ -104,6 +157,20 @@ class ServerConfig:
         require(self.krum_select >= 1, "krum_select must be >= 1")
         require(self.server_learning_rate > 0, "server_learning_rate must be > 0")
         require(0.0 <= self.server_momentum < 1.0, "server_momentum must be in [0, 1)")
+        require(
+            self.server_optimizer == "sgd" or self.server_momentum == 0.0,
+            f"server_momentum is sgd's (FedAvgM); server_optimizer {self.server_optimizer} uses server_beta1 instead",
+        )
+        require(0.0 <= self.server_beta1 < 1.0, "server_beta1 must be in [0, 1)")
+        require(0.0 <= self.server_beta2 < 1.0, "server_beta2 must be in [0, 1)")
+        require(math.isfinite(self.server_tau) and self.server_tau > 0, "server_tau must be finite and > 0")
+        require(
+            self.lr_schedule != "cosine" or self.num_rounds >= 1,
+            "lr_schedule cosine decays over num_rounds, which must then be >= 1",
+        )
+        require(0.0 < self.lr_min_fraction <= 1.0, "lr_min_fraction must be in (0, 1]")
+        require(self.lr_step_rounds >= 1, "lr_step_rounds must be >= 1")
+        require(0.0 < self.lr_step_gamma <= 1.0, "lr_step_gamma must be in (0, 1]")
         require(self.local_epochs >= 1 and self.batch_size >= 1, "local_epochs and batch_size must be >= 1")
         require(self.learning_rate > 0, "learning_rate must be > 0")
         require(0.0 < self.topk_fraction <= 1.0, "topk_fraction must be in (0, 1]")
@@ -113,6 +180,36 @@ class ServerConfig:
         require(self.max_update_bytes > 0, "max_update_bytes must be > 0")
         require(math.isfinite(self.max_update_l2_norm) and self.max_update_l2_norm > 0, "max_update_l2_norm must be finite and > 0")
         require(self.max_examples_per_client >= 1, "max_examples_per_client must be >= 1")
+        require(
+            math.isfinite(self.dp_noise_multiplier) and self.dp_noise_multiplier >= 0,
+            "dp_noise_multiplier must be finite and >= 0 (0: DP off)",
+        )
+        require(math.isfinite(self.dp_clip_norm) and self.dp_clip_norm > 0, "dp_clip_norm must be finite and > 0")
+        require(0.0 < self.dp_delta < 1.0, "dp_delta must be in (0, 1)")
+        require(self.dp_target_epsilon is None or self.dp_target_epsilon > 0, "dp_target_epsilon must be > 0 (or unset)")
+        require(0.0 < self.dp_clip_target_quantile < 1.0, "dp_clip_target_quantile must be in (0, 1)")
+        require(self.dp_clip_learning_rate > 0, "dp_clip_learning_rate must be > 0")
+        if self.dp_noise_multiplier > 0:
+            require(
+                self.strategy in ("fedavg", "fedprox"),
+                f"DP (dp_noise_multiplier > 0) needs strategy fedavg or fedprox, the unweighted mean of clipped updates; "
+                f"{self.strategy} has no bounded sensitivity to noise",
+            )
+            require(self.update_kind == "delta", "DP clips deltas: update_kind must be delta")
+            require(
+                self.update_encoding != "topk" or not self.topk_error_feedback,
+                "DP with topk updates needs topk_error_feedback off: the carried residual would escape the clipping",
+            )
+            require(self.over_selection == 1.0, "DP samples vehicles by Poisson sampling with rate fraction_fit: over_selection must be 1")
+            require(
+                not self.dp_adaptive_clipping or self.dp_mode == "central",
+                "dp_adaptive_clipping needs dp_mode central: the server must see whether each update was clipped",
+            )
+        else:
+            require(
+                self.dp_target_epsilon is None and not self.dp_adaptive_clipping,
+                "dp_target_epsilon and dp_adaptive_clipping need DP on (dp_noise_multiplier > 0)",
+            )
         require(math.isfinite(self.resume_grace_s) and self.resume_grace_s >= 0, "resume_grace_s must be finite and >= 0")
         require(self.grpc_workers >= 4, "grpc_workers must be >= 4")
         require(0 <= self.metrics_port < 65536, "metrics_port must be a port number")

@@ -20,11 +20,12 @@ import time
 import uuid
 from collections.abc import Callable
 
-from fedvru.server.selection import sample_clients
+from fedvru.server.privacy import DpAggregator, PrivacyMechanism, RoundPlan, privacy_settings
+from fedvru.server.selection import poisson_sample, sample_clients
 from fedvru.server.service import KIND_EVALUATE, KIND_FIT, FederationService, ModelVersion, OpenPhase, record_accepted
 from fedvru.server.store import PHASE_DONE, PHASE_EVALUATE, PHASE_FAILED, PHASE_FIT, RoundRecord, TaskRecord
 from fedvru.common.training import EvaluationResult
-from fedvru.server.strategy import AggregationError
+from fedvru.server.strategy import AggregationError, Aggregator, ClientFitSettings
 from fedvru.server.validation import decode_delta, first_non_finite, parse_update
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,11 @@ class RoundDriver:
         self._store = service.store
         self._strategy = service.strategy
         self._telemetry = service.telemetry
+        dp = privacy_settings(self._config)
+        # DP off: None, and the rounds run exactly as without the privacy module
+        self._privacy = PrivacyMechanism(dp, self._store.committed_round_stats(), self._store.privacy_state()) if dp else None
+        if self._privacy is not None:
+            self._telemetry.privacy_epsilon.set(self._privacy.epsilon)
         self._resume()
         self._refresh_gauges()
 
@@ -96,16 +102,25 @@ class RoundDriver:
                 service.lock.wait(min(remaining_s, _WAIT_SLICE_S))
         round_number = service.completed_rounds + 1
         attempt = self._store.failed_attempts(round_number) + 1
-        selection = sample_clients(
-            candidates,
-            fraction=config.fraction_fit,
-            minimum=config.min_fit_clients,
-            over_selection=config.over_selection,
-            seed=config.seed,
-            round_number=round_number,
-            attempt=attempt,
-            phase=KIND_FIT,
-        )
+        stats: dict[str, object] = {}
+        if self._privacy is None:
+            selection = sample_clients(
+                candidates,
+                fraction=config.fraction_fit,
+                minimum=config.min_fit_clients,
+                over_selection=config.over_selection,
+                seed=config.seed,
+                round_number=round_number,
+                attempt=attempt,
+                phase=KIND_FIT,
+            )
+        else:
+            plan = self._privacy.plan(len(candidates))
+            if not isinstance(plan, RoundPlan):
+                self._finish_early(plan)
+                return
+            selection = poisson_sample(candidates, rate=plan.sampling_rate)
+            stats.update(plan.stats())
         now = service.clock()
         model = service.model
         record = RoundRecord(
@@ -117,16 +132,29 @@ class RoundDriver:
             deadline_unix=now + config.round_timeout_s,
             started_unix=now,
             closed_unix=None,
-            stats={"selected": len(selection.client_ids)},
+            stats={"selected": len(selection.client_ids), **stats},
         )
         tasks = [TaskRecord(uuid.uuid4().hex, round_number, attempt, KIND_FIT, cid, model.version) for cid in selection.client_ids]
-        phase = OpenPhase(
-            record, {t.task_id: t for t in tasks}, self._strategy.configure_fit(round_number), self._strategy.aggregator(model.state)
-        )
+        phase = OpenPhase(record, {t.task_id: t for t in tasks}, self._fit_settings(record), self._fit_aggregator(record))
         self._store.open_round(record, tasks)
         self._publish(phase)
         self._telemetry.clients_selected.set(len(tasks))
         log.info("round %d (attempt %d): %d clients selected", round_number, attempt, len(tasks))
+
+    def _fit_settings(self, record: RoundRecord) -> ClientFitSettings:
+        settings = self._strategy.configure_fit(record.round)
+        return settings if self._privacy is None else self._privacy.fit_settings(settings, record.stats)
+
+    def _fit_aggregator(self, record: RoundRecord) -> Aggregator:
+        """The strategy's aggregator, or under DP the clipped, noised sum over the expected count of the round's plan."""
+        state = self._service.model.state
+        return self._strategy.aggregator(state) if self._privacy is None else self._privacy.aggregator(state, record.stats)
+
+    def _finish_early(self, why: str) -> None:
+        """End the federation before num_rounds: no round may open (its privacy budget is spent)."""
+        with self._service.lock:
+            self._service.finish_reason = why
+        log.warning("the federation finishes after %d round(s): %s", self._service.completed_rounds, why)
 
     def _publish(self, phase: OpenPhase) -> None:
         service = self._service
@@ -189,9 +217,14 @@ class RoundDriver:
             self._fail_attempt(record, f"the aggregate of {accepted} updates holds NaN or Inf in tensor {broken}; not committed")
             return
         phase.mark("aggregate")
+        privacy_state = None
+        if self._privacy is not None:
+            assert isinstance(phase.aggregator, DpAggregator)
+            record.stats.update(self._privacy.spend(phase.aggregator))
+            privacy_state = self._privacy.state_json()
         evaluate = self._strategy.configure_evaluate(record.round)
         snapshot, payload = self._store.commit_round(
-            record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE
+            record, new_state, self._strategy.state_dict(), PHASE_EVALUATE if evaluate else PHASE_DONE, privacy_state
         )
         phase.mark("commit")
         self._store.release_update_slots(record)
@@ -208,9 +241,12 @@ class RoundDriver:
         self._telemetry.rounds_completed.inc()
         if record.stats["train_loss"] is not None:
             self._telemetry.train_loss.set(record.stats["train_loss"])
+        if self._privacy is not None:
+            self._telemetry.privacy_epsilon.set(self._privacy.epsilon)
         log.info(
-            "round %d closed: %d/%d updates, model v%d, train loss %s",
+            "round %d closed: %d/%d updates, model v%d, train loss %s%s",
             record.round, accepted, len(phase.tasks), snapshot.version, record.stats["train_loss"],
+            "" if self._privacy is None else f", epsilon {self._privacy.epsilon:.4f} (delta {self._privacy.settings.delta:g})",
         )
         if evaluate:
             record.phase = PHASE_EVALUATE
@@ -282,15 +318,15 @@ class RoundDriver:
         if record is None:
             return
         record.deadline_unix = max(record.deadline_unix, service.clock() + self._config.resume_grace_s)
-        settings = self._strategy.configure_fit(record.round)
+        settings = self._fit_settings(record)
         if record.phase == PHASE_FIT:
             tasks = self._store.tasks(record.round, record.attempt, KIND_FIT)
-            aggregator = self._strategy.aggregator(service.model.state)
+            aggregator = self._fit_aggregator(record)
             phase = OpenPhase(record, {t.task_id: t for t in tasks}, settings, aggregator)
             for accepted in self._store.accepted_updates(record.round, record.attempt):
                 update = parse_update(self._store.update_payload(accepted.task_id))
                 # acknowledged updates count whatever the limits are now: no norm bound on replay
-                aggregator.add(decode_delta(update, service.model.state, math.inf), accepted.num_examples)
+                aggregator.add(decode_delta(update, service.model.state, math.inf), accepted.num_examples, update.local_steps)
                 record_accepted(phase, accepted)
             service.open = phase
             log.info("resumed round %d with %d journaled update(s)", record.round, len(phase.done))

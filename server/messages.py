@@ -16,6 +16,11 @@ UPDATE_KIND_OF_NAME = {
     "full": tensor_pb2.UPDATE_KIND_FULL,
 }
 TASK_KIND_OF_NAME = {"fit": federation_pb2.TASK_KIND_FIT, "evaluate": federation_pb2.TASK_KIND_EVALUATE}
+CLIENT_OPTIMIZER_OF_NAME = {
+    "adam": federation_pb2.CLIENT_OPTIMIZER_ADAM,
+    "sgd": federation_pb2.CLIENT_OPTIMIZER_SGD,
+    "rmsprop": federation_pb2.CLIENT_OPTIMIZER_RMSPROP,
+}
 
 
 def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundConfig:
@@ -27,6 +32,11 @@ def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundCon
         update_encoding=ENCODING_BY_NAME[settings.update_encoding],
         topk_fraction=settings.topk_fraction,
         update_kind=UPDATE_KIND_OF_NAME[settings.update_kind],
+        client_optimizer=CLIENT_OPTIMIZER_OF_NAME[settings.client_optimizer],
+        keep_client_optimizer_state=settings.client_optimizer_state == "keep",
+        topk_error_feedback=settings.topk_error_feedback,
+        dp_clip_norm=settings.dp_clip_norm,
+        dp_noise_stddev=settings.dp_noise_stddev,
     )
 
 

@@ -33,7 +33,7 @@ class StoredDeltas(Aggregator):
         self._layout = {name: (tensor.shape, sum_dtype(tensor.dtype)) for name, tensor in reference.items()}
         self._deltas: list[State] = []
 
-    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int) -> None:
+    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None) -> None:
         for name, (shape, _) in self._layout.items():  # checked here, or a stray shape only fails at the close
             if delta[name].shape != shape:
                 raise ValueError(f"delta tensor {name} has shape {tuple(delta[name].shape)}, the model's is {tuple(shape)}")
@@ -118,8 +118,8 @@ class KrumSelection(StoredDeltas):
         """K ≥ 2f + 3 for Krum's guarantee, and K ≥ f + m so that m honest updates can be chosen."""
         return max(2 * self._byzantine + 3, self._byzantine + self._select)
 
-    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int) -> None:
-        super()._add(delta, num_examples)
+    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None) -> None:
+        super()._add(delta, num_examples, local_steps)
         new = self._deltas[-1]
         self._distances.append([_squared_distance(new, held) for held in self._deltas[:-1]])
 

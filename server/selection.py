@@ -42,3 +42,18 @@ def sample_clients(
     asked = min(len(ordered), math.ceil(wanted * over_selection))
     rng = random.Random(f"fedvru-selection:{seed}:{round_number}:{attempt}:{phase}")
     return Selection(client_ids=tuple(sorted(rng.sample(ordered, asked))), results_wanted=wanted)
+
+
+
+def poisson_sample(available_ids: Sequence[str], *, rate: float) -> Selection:
+    """Each client independently with probability ``rate``: the Poisson sampling DP-FedAvg's accountant assumes.
+
+    No minimum and no over-selection (either would change who is sampled with what
+    probability); the round waits for every sampled client until its deadline. The draw uses
+    the operating system's entropy, not the run's seed: the amplification by sampling that the
+    accountant counts on holds only against whoever cannot tell who was sampled. A restarted
+    server does not draw again: the open round's tasks are in the store.
+    """
+    rng = random.SystemRandom()
+    chosen = tuple(cid for cid in sorted(set(available_ids)) if rng.random() < rate)
+    return Selection(client_ids=chosen, results_wanted=len(chosen))

@@ -40,6 +40,7 @@ from fedvru.server.strategy import Aggregator, ClientFitSettings, Strategy
 from fedvru.server.telemetry import ServerTelemetry
 from fedvru.server.validation import (
     check_evaluation_values,
+    check_local_steps,
     check_registration,
     check_update_message,
     decode_delta,
@@ -178,6 +179,7 @@ class FederationService:
         self.completed_rounds = store.completed_rounds()
         self.open: OpenPhase | None = None
         self.stopping = False
+        self.finish_reason: str | None = None  # set when the federation ends before num_rounds (its privacy budget is spent)
         self._subscribers: dict[str, Callable[[], None]] = {}
         self._told_finished: set[str] = set()
         self._late_tasks: set[str] = set()
@@ -186,7 +188,8 @@ class FederationService:
 
     @property
     def finished(self) -> bool:
-        return self.config.num_rounds > 0 and self.completed_rounds >= self.config.num_rounds and self.open is None
+        rounds_done = self.config.num_rounds > 0 and self.completed_rounds >= self.config.num_rounds
+        return (rounds_done or self.finish_reason is not None) and self.open is None
 
     @property
     def model_version(self) -> int:
@@ -405,6 +408,7 @@ class FederationService:
                     f"update is based on model version {update.base_model_version}, the task's is {task.model_version}",
                 )
             _check_example_count(update.num_examples, client.num_train_examples)
+            check_local_steps(update.local_steps, update.num_examples, self.config.local_epochs, self.config.batch_size)
             with self.lock:
                 self._check_still_open(task, self.store.is_accepted)
                 base_state = self.model.state
@@ -420,7 +424,7 @@ class FederationService:
             try:
                 self.store.journal_update(task, accepted, payload)
                 with self._compute_lock:
-                    phase.aggregator.add(delta, accepted.num_examples)
+                    phase.aggregator.add(delta, accepted.num_examples, update.local_steps)
             except BaseException:
                 with self.lock:
                     phase.journaling.discard(task.task_id)
@@ -474,7 +478,7 @@ def record_accepted(phase: OpenPhase, accepted: AcceptedUpdate) -> None:
 
 HISTORY_FIELDS = (
     "selected", "completed", "late", "rejected", "stragglers", "cancelled",
-    "num_examples", "train_loss", "ade", "fde", "evaluated", "duration_s", "bytes_up", "bytes_down",
+    "num_examples", "train_loss", "ade", "fde", "evaluated", "duration_s", "bytes_up", "bytes_down", "epsilon",
 )
 
 
@@ -495,7 +499,7 @@ def round_history(records: list[RoundRecord]) -> list[dict[str, object]]:
             continue
         entry: dict[str, object] = {"round": record.round, "model_version": record.model_version + 1}
         for name in HISTORY_FIELDS:
-            default = None if name in ("train_loss", "ade", "fde") else 0
+            default = None if name in ("train_loss", "ade", "fde", "epsilon") else 0
             entry[name] = record.stats.get(name, default)
         entry["phases"] = record.stats.get("fit_phases", {})
         entry["failed_attempts"] = failed.get(record.round, 0)

@@ -19,7 +19,9 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+import types
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
@@ -38,10 +40,23 @@ log = logging.getLogger(__name__)
 
 SERVER_READY_TIMEOUT_S = 120.0
 CLIENT_EXIT_TIMEOUT_S = 60.0
+OPTIMISATION_SETTINGS = (
+    "learning_rate", "lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma", "client_optimizer",
+    "client_optimizer_state", "server_optimizer", "server_learning_rate", "server_momentum", "server_beta1",
+    "server_beta2", "server_tau", "topk_fraction", "topk_error_feedback",
+)
+"""ServerConfig settings ``simulate`` takes as flags of the same name, help and default, and hands to its server."""
+PRIVACY_SETTINGS = (
+    "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon", "dp_mode", "dp_adaptive_clipping",
+    "dp_clip_target_quantile", "dp_clip_learning_rate",
+    "min_fit_results",  # distributed DP: the quorum Q each vehicle's noise share zC/sqrt(Q) is sized for
+)
+"""The client-level DP settings (``fedvru.server.privacy``) ``simulate`` takes the same way."""
 TABLE_COLUMNS = (
     ("round", "{:>5}"), ("selected", "{:>8}"), ("completed", "{:>9}"), ("stragglers", "{:>10}"), ("late", "{:>4}"),
     ("train_loss", "{:>10}"),
     ("ade", "{:>6}"), ("fde", "{:>6}"), ("duration_s", "{:>10}"), ("bytes_up", "{:>10}"), ("bytes_down", "{:>10}"),
+    ("epsilon", "{:>7}"),
 )
 
 
@@ -51,6 +66,7 @@ class SimulationPlan:
     rounds: int
     out_dir: Path
     data: Path | None
+    dataset: str  # what --data holds: ethucy, sdd or nuscenes
     seed: int
     strategy: str
     proximal_mu: float
@@ -65,6 +81,8 @@ class SimulationPlan:
     dropout_probability: float
     eval_every: int
     perceive_shards: bool
+    optimisation: dict[str, object] = field(default_factory=dict)  # of OPTIMISATION_SETTINGS, as ServerConfig takes them
+    privacy: dict[str, object] = field(default_factory=dict)  # of PRIVACY_SETTINGS, as ServerConfig takes them
 
     def slowdown_of(self, index: int) -> float:
         """Vehicles get evenly spread slowdowns from 1 (the fastest) to ``max_slowdown``."""
@@ -77,10 +95,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clients", type=int, default=5, help="number of vehicle processes (default: 5)")
     parser.add_argument("--rounds", type=int, default=10, help="federated rounds to run (default: 10)")
     parser.add_argument("--out", type=Path, default=Path("fedvru-sim"), help="output folder (default: fedvru-sim)")
-    parser.add_argument("--data", type=Path, default=None, help="folder of ETH/UCY-format files instead of synthetic crowds")
+    parser.add_argument("--data", type=Path, default=None, help="dataset folder (see --dataset) instead of synthetic crowds")
+    parser.add_argument(
+        "--dataset", choices=["ethucy", "sdd", "nuscenes"], default="ethucy",
+        help="what --data holds: ETH/UCY-format files, an SDD root (with estimated_scales.yaml), "
+        "or nuScenes tables <dataroot>/<version> (default: ethucy)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of data, sampling and model (default: 0)")
     parser.add_argument(
-        "--strategy", choices=["fedavg", "fedprox", "median", "trimmed-mean", "krum"], default="fedprox", help="default: fedprox"
+        "--strategy", choices=typing.get_args(typing.get_type_hints(ServerConfig)["strategy"]), default="fedprox",
+        help="default: fedprox",
     )
     parser.add_argument("--proximal-mu", type=float, default=0.01, help="FedProx mu (default: 0.01)")
     parser.add_argument(
@@ -107,6 +131,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="vehicles train on their shards run through emulated detections, SORT and trajectory building",
     )
+    for name in (*OPTIMISATION_SETTINGS, *PRIVACY_SETTINGS):
+        _add_server_setting(parser, name)
+
+
+def _add_server_setting(parser: argparse.ArgumentParser, name: str) -> None:
+    """A flag for one ServerConfig field, with the field's type, choices, default and help."""
+    spec = ServerConfig.__dataclass_fields__[name]
+    annotation = typing.get_type_hints(ServerConfig)[name]
+    if isinstance(annotation, types.UnionType):  # X | None: a flag of type X, unset by default
+        (annotation,) = (member for member in typing.get_args(annotation) if member is not type(None))
+    flag = "--" + name.replace("_", "-")
+    help_text = f"{spec.metadata['help']} (default: {spec.default})"
+    if typing.get_origin(annotation) is typing.Literal:
+        parser.add_argument(flag, dest=name, choices=typing.get_args(annotation), default=spec.default, help=help_text)
+    elif annotation is bool:
+        parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=spec.default, help=help_text)
+    else:
+        parser.add_argument(flag, dest=name, type=annotation, default=spec.default, metavar=name.upper(), help=help_text)
 
 
 def _free_port() -> int:
@@ -139,6 +181,8 @@ def _format_cell(name: str, value: object) -> str:
         return f"{value:.3f}"
     if name == "duration_s":
         return f"{value:.1f}"
+    if name == "epsilon":
+        return f"{value:.2f}"
     return str(value)
 
 
@@ -172,6 +216,8 @@ def server_settings(plan: SimulationPlan) -> dict[str, object]:
         "eval_every": plan.eval_every,
         "heartbeat_interval_s": 2.0,
         "max_long_poll_s": 5.0,
+        **plan.optimisation,
+        **plan.privacy,
     }
 
 
@@ -184,7 +230,12 @@ def server_command(plan: SimulationPlan, address: str, metrics_port: int, pki: D
         "tls_key_file": pki.server_key_file,
         "tokens_file": pki.tokens_file,
     }
-    flags = [f"--{name.replace('_', '-')}={value}" for name, value in settings.items()]
+    flags = [
+        (f"--{name.replace('_', '-')}" if value else f"--no-{name.replace('_', '-')}")
+        if isinstance(value, bool)
+        else f"--{name.replace('_', '-')}={value}"
+        for name, value in settings.items()
+    ]
     return [sys.executable, "-m", "fedvru.server", *flags]
 
 
@@ -199,7 +250,7 @@ def vehicle_config(plan: SimulationPlan, index: int) -> ClientConfig:
         train_seed=plan.seed * 1000 + index,
         slowdown=plan.slowdown_of(index),
         dropout_probability=plan.dropout_probability,
-        dataset="ethucy" if plan.data is not None else "synthetic",
+        dataset=plan.dataset if plan.data is not None else "synthetic",
         data_path=plan.data,
         perceive_shard=plan.perceive_shards,
     )
@@ -325,6 +376,7 @@ def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
         rounds=args.rounds,
         out_dir=args.out,
         data=args.data,
+        dataset=args.dataset,
         seed=args.seed,
         strategy=args.strategy,
         proximal_mu=args.proximal_mu,
@@ -339,6 +391,8 @@ def plan_from_args(args: argparse.Namespace) -> SimulationPlan:
         dropout_probability=args.dropout,
         eval_every=args.eval_every,
         perceive_shards=args.perceive_shards,
+        optimisation={name: getattr(args, name) for name in OPTIMISATION_SETTINGS},
+        privacy={name: getattr(args, name) for name in PRIVACY_SETTINGS},
     )
 
 

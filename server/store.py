@@ -60,6 +60,9 @@ PHASE_DONE = "done"
 PHASE_FAILED = "failed"
 OPEN_PHASES = (PHASE_FIT, PHASE_EVALUATE)
 
+# The meta key of the privacy state (fedvru.server.privacy) committed with each model under DP.
+PRIVACY_STATE_KEY = "privacy_state"
+
 # Model versions live in a ring of this many files, each overwritten in place (see
 # fedvru.server.slots): the latest version is all a restart needs, the others are history.
 KEEP_MODEL_FILES = 5
@@ -439,9 +442,13 @@ class StateStore:
         new_state: Mapping[str, torch.Tensor],
         strategy_state: Mapping[str, torch.Tensor],
         next_phase: str,
+        privacy_state: str | None = None,
     ) -> tuple[ModelSnapshot, bytes]:
         """Store the aggregated model as the next version, close the fit phase, drop its journal bytes.
 
+        ``privacy_state`` (DP on: the noise generator and the next clip norm) is committed in the
+        same transaction as the model and the round's stats, which hold its epsilon: a model,
+        the budget it spent and the noise state after it are durable together or not at all.
         Returns the new snapshot and its serialized ModelState, so nothing is read back.
         """
         version = record.model_version + 1
@@ -461,11 +468,25 @@ class StateStore:
                 "INSERT OR REPLACE INTO models VALUES (?, ?, ?, ?, ?, ?)",
                 (version, digest, record.round, time.time(), len(payload), strategy_bytes),
             )
+            if privacy_state is not None:
+                db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (PRIVACY_STATE_KEY, privacy_state))
             self._close_row(db, record, next_phase)
         snapshot = ModelSnapshot(
             version, digest, record.round, dict(new_state), meta["model_name"], meta["model_hparams_json"]
         )
         return snapshot, payload
+
+    def privacy_state(self) -> str | None:
+        """The privacy state committed with the latest model (None before the first DP round)."""
+        rows = self._query("SELECT value FROM meta WHERE key=?", (PRIVACY_STATE_KEY,))
+        return str(rows[0][0]) if rows else None
+
+    def committed_round_stats(self) -> list[dict[str, object]]:
+        """The stats of every fit attempt that committed a model, in round order: what the privacy ledger is rebuilt from."""
+        rows = self._query(
+            "SELECT stats FROM rounds WHERE phase IN (?, ?) ORDER BY round, attempt", (PHASE_EVALUATE, PHASE_DONE)
+        )
+        return [json.loads(stats) for (stats,) in rows]
 
     def update_round_stats(self, record: RoundRecord) -> None:
         """Rewrite a round's stats (timings known only after its commit)."""

@@ -9,15 +9,17 @@ in memory, so what is measured in one is what runs in the other (Flower's design
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import ClassVar
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar
 
 import torch
 
-from fedvru.common.training import EvaluationResult
-from fedvru.server.config import EncodingName
+from fedvru.common.training import ClientOptimizerName, EvaluationResult, OptimizerStatePolicy
+from fedvru.server.config import EncodingName, LrScheduleName
+from fedvru.server.server_optimizers import ServerOptimizer, build_server_optimizer
 
 State = dict[str, torch.Tensor]
 
@@ -33,6 +35,49 @@ class ClientFitSettings:
     update_encoding: EncodingName
     topk_fraction: float
     update_kind: str  # "delta" or "full"
+    client_optimizer: ClientOptimizerName = "adam"
+    client_optimizer_state: OptimizerStatePolicy = "reset"
+    topk_error_feedback: bool = True  # top-k deltas only: the vehicle carries what top-k dropped into its next delta
+    dp_clip_norm: float = 0.0  # > 0 (DP on): the vehicle clips its delta to this L2 norm (fedvru.server.privacy)
+    dp_noise_stddev: float = 0.0  # > 0 (distributed DP): the vehicle adds N(0, σ²) per coordinate to its clipped delta
+
+
+@dataclass(frozen=True)
+class LearningRateSchedule:
+    """The client learning rate of each round, as a fraction of ``learning_rate``.
+
+    ``constant`` keeps it; ``cosine`` decays it along a half cosine from the full rate in round 1
+    to ``min_fraction`` of it in round ``num_rounds`` (Loshchilov & Hutter, ICLR 2017, without
+    restarts); ``step`` multiplies it by ``step_gamma`` every ``step_rounds`` rounds. A vehicle
+    trains each round at the rate its round config carries, so a schedule over rounds is how a
+    federation anneals its clients' steps.
+    """
+
+    kind: LrScheduleName = "constant"
+    num_rounds: int = 0  # the federation's; cosine needs it
+    min_fraction: float = 0.1
+    step_rounds: int = 10
+    step_gamma: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.kind == "cosine" and self.num_rounds < 1:
+            raise ValueError("lr_schedule cosine decays over num_rounds, which must then be >= 1")
+        if not 0.0 < self.min_fraction <= 1.0:
+            raise ValueError(f"lr_min_fraction must be in (0, 1], got {self.min_fraction}")
+        if self.step_rounds < 1:
+            raise ValueError(f"lr_step_rounds must be >= 1, got {self.step_rounds}")
+        if not 0.0 < self.step_gamma <= 1.0:
+            raise ValueError(f"lr_step_gamma must be in (0, 1], got {self.step_gamma}")
+
+    def learning_rate(self, base_learning_rate: float, round_number: int) -> float:
+        """The rate of round ``round_number`` (1-based); rounds past ``num_rounds`` stay at cosine's minimum."""
+        if self.kind == "cosine":
+            progress = min(1.0, (round_number - 1) / (self.num_rounds - 1)) if self.num_rounds > 1 else 0.0
+            fraction = self.min_fraction + (1.0 - self.min_fraction) * (1.0 + math.cos(math.pi * progress)) / 2.0
+            return base_learning_rate * fraction
+        if self.kind == "step":
+            return base_learning_rate * self.step_gamma ** ((round_number - 1) // self.step_rounds)
+        return base_learning_rate
 
 
 @dataclass(frozen=True)
@@ -61,7 +106,9 @@ class Aggregator(ABC):
 
     ``add`` is called once per accepted update as it arrives (and again for each journaled
     update when a restarted server replays its open round), so the order of arrival must not
-    matter beyond float rounding. Each rule states the memory it holds.
+    matter beyond float rounding. ``local_steps`` is the update's count of local optimiser steps
+    (``ModelUpdate.local_steps``, checked by the server before); only FedNova uses it. Each rule
+    states the memory it holds.
     """
 
     def __init__(self, reference: Mapping[str, torch.Tensor]) -> None:
@@ -69,17 +116,17 @@ class Aggregator(ABC):
         self.total_examples = 0
         self.num_updates = 0
 
-    def add(self, delta: Mapping[str, torch.Tensor], num_examples: int) -> None:
+    def add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None = None) -> None:
         if num_examples <= 0:
             raise ValueError(f"num_examples must be positive, got {num_examples}")
         if delta.keys() != set(self._names):
             raise ValueError("delta tensors do not match the model's tensors")
-        self._add(delta, num_examples)
+        self._add(delta, num_examples, local_steps)
         self.total_examples += num_examples
         self.num_updates += 1
 
     @abstractmethod
-    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int) -> None: ...
+    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None) -> None: ...
 
     def result(self) -> State:
         """The round's aggregate delta, as new tensors."""
@@ -98,7 +145,7 @@ class WeightedMean(Aggregator):
         super().__init__(reference)
         self._weighted_sum: State = {name: torch.zeros_like(t, dtype=sum_dtype(t.dtype)) for name, t in reference.items()}
 
-    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int) -> None:
+    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None) -> None:
         for name, total in self._weighted_sum.items():
             total.add_(delta[name], alpha=float(num_examples))
 
@@ -106,15 +153,46 @@ class WeightedMean(Aggregator):
         return {name: total / self.total_examples for name, total in self._weighted_sum.items()}
 
 
+class NormalisedMean(Aggregator):
+    """FedNova's τ_eff·Σ pᵢ·Δᵢ/τᵢ, pᵢ = nᵢ/Σn and τ_eff = Σ pᵢτᵢ (Wang et al., NeurIPS 2020).
+
+    A client that ran τᵢ local steps moved about τᵢ times as far as one that ran one step, so
+    FedAvg's mean follows the clients that ran most (stragglers that stopped early on their
+    budget pull less, big shards more). Averaging the per-step directions Δᵢ/τᵢ and taking τ_eff
+    steps along their mean removes that objective inconsistency. Running sums Σ nᵢ·Δᵢ/τᵢ and
+    Σ nᵢ·τᵢ: one model's worth of memory. With equal τᵢ it is FedAvg's weighted mean. The
+    derivation is for local SGD; with Adam or RMSprop clients the same normalisation is applied
+    to steps that are not gradient steps of equal size.
+    """
+
+    def __init__(self, reference: Mapping[str, torch.Tensor]) -> None:
+        super().__init__(reference)
+        self._direction_sum: State = {name: torch.zeros_like(t, dtype=sum_dtype(t.dtype)) for name, t in reference.items()}
+        self._weighted_steps = 0  # Σ nᵢ·τᵢ, exact
+
+    def _add(self, delta: Mapping[str, torch.Tensor], num_examples: int, local_steps: int | None) -> None:
+        if local_steps is None or local_steps <= 0:
+            raise ValueError(f"FedNova needs each update's positive local_steps, got {local_steps}")
+        for name, total in self._direction_sum.items():
+            total.add_(delta[name], alpha=num_examples / local_steps)
+        self._weighted_steps += num_examples * local_steps
+
+    def _result(self) -> State:
+        effective_steps = self._weighted_steps / self.total_examples  # τ_eff
+        return {name: total * effective_steps / self.total_examples for name, total in self._direction_sum.items()}
+
+
 class Strategy(ABC):
     """One federated optimisation rule: client settings, aggregation rule and server step.
 
-    The server step is ``w + η·v`` with ``v`` the aggregate delta, or with server momentum
-    ``v ← β·v + aggregate`` (FedAvgM, Hsu et al. 2019); η is the server learning rate. The
-    momentum buffer is the strategy state that must survive a restart.
+    The server step is the server optimiser's (:mod:`fedvru.server.server_optimizers`) along
+    the aggregate delta: ``w + η·Δ`` by default, FedAvgM with ``server_momentum``, or FedAdam,
+    FedYogi, FedAdagrad; any aggregation rule composes with any optimiser. The optimiser's
+    buffers are the strategy state that must survive a restart.
     """
 
     name: ClassVar[str]
+    sends_proximal_mu: ClassVar[bool] = False  # FedProx's μ reaches clients; the other rules send 0
 
     def __init__(
         self,
@@ -122,33 +200,42 @@ class Strategy(ABC):
         server_learning_rate: float = 1.0,
         server_momentum: float = 0.0,
         eval_every: int = 1,
+        *,
+        server_optimizer: str = "sgd",
+        server_beta1: float = 0.9,
+        server_beta2: float = 0.99,
+        server_tau: float = 1e-3,
+        lr_schedule: LearningRateSchedule = LearningRateSchedule(),
     ) -> None:
         self._settings = settings
         self.server_learning_rate = server_learning_rate
         self.server_momentum = server_momentum
         self.eval_every = eval_every
-        self._momentum: State = {}
+        self.lr_schedule = lr_schedule
+        self.server_optimizer: ServerOptimizer = build_server_optimizer(
+            server_optimizer,
+            learning_rate=server_learning_rate,
+            momentum=server_momentum,
+            beta1=server_beta1,
+            beta2=server_beta2,
+            tau=server_tau,
+        )
 
     def configure_fit(self, round_number: int) -> ClientFitSettings:
-        """What the clients of this round's fit tasks are told to do."""
-        return self._settings
+        """What the clients of this round's fit tasks are told to do: the settings at this round's learning rate."""
+        return replace(
+            self._settings,
+            learning_rate=self.lr_schedule.learning_rate(self._settings.learning_rate, round_number),
+            proximal_mu=self._settings.proximal_mu if self.sends_proximal_mu else 0.0,
+        )
 
     @abstractmethod
     def aggregator(self, reference: Mapping[str, torch.Tensor]) -> Aggregator:
         """A fresh aggregator for one round's deltas against the model ``reference``."""
 
     def aggregate_fit(self, global_state: Mapping[str, torch.Tensor], aggregator: Aggregator) -> State:
-        """The next global model from the current one and the round's aggregated deltas."""
-        step = aggregator.result()  # new tensors, updated in place below
-        if self.server_momentum > 0.0:
-            for name, mean in step.items():
-                previous = self._momentum.get(name)
-                self._momentum[name] = mean if previous is None else previous.mul_(self.server_momentum).add_(mean)
-            step = {name: momentum.clone() for name, momentum in self._momentum.items()}
-        return {
-            name: step[name].mul_(self.server_learning_rate).add_(tensor).to(tensor.dtype)
-            for name, tensor in global_state.items()
-        }
+        """The next global model: one server optimiser step along the round's aggregate delta."""
+        return self.server_optimizer.step(global_state, aggregator.result())
 
     def configure_evaluate(self, round_number: int) -> bool:
         """Whether the model committed in this round is evaluated by clients."""
@@ -164,19 +251,17 @@ class Strategy(ABC):
         return EvaluationSummary(ade, fde, len(results))
 
     def state_dict(self) -> State:
-        return {name: tensor.clone() for name, tensor in self._momentum.items()}
+        """The server optimiser's buffers, persisted with every committed model."""
+        return self.server_optimizer.state_dict()
 
     def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
-        self._momentum = {name: tensor.clone() for name, tensor in state.items()}
+        self.server_optimizer.load_state_dict(state)
 
 
 class FedAvg(Strategy):
     """Federated averaging (McMahan et al., AISTATS 2017): the example-weighted mean delta."""
 
     name = "fedavg"
-
-    def configure_fit(self, round_number: int) -> ClientFitSettings:
-        return ClientFitSettings(**{**self._settings.__dict__, "proximal_mu": 0.0})
 
     def aggregator(self, reference: Mapping[str, torch.Tensor]) -> Aggregator:
         return WeightedMean(reference)
@@ -190,12 +275,23 @@ class FedProx(FedAvg):
     """
 
     name = "fedprox"
-
-    def configure_fit(self, round_number: int) -> ClientFitSettings:
-        return self._settings
+    sends_proximal_mu = True
 
 
-STRATEGIES: dict[str, type[Strategy]] = {FedAvg.name: FedAvg, FedProx.name: FedProx}
+class FedNova(FedAvg):
+    """FedNova (Wang et al., NeurIPS 2020): FedAvg's client settings, the step-normalised mean of :class:`NormalisedMean`.
+
+    The server refuses an update whose ``local_steps`` is not positive or exceeds what the
+    round's settings allow (``fedvru.server.validation.check_local_steps``).
+    """
+
+    name = "fednova"
+
+    def aggregator(self, reference: Mapping[str, torch.Tensor]) -> Aggregator:
+        return NormalisedMean(reference)
+
+
+STRATEGIES: dict[str, type[Strategy]] = {rule.name: rule for rule in (FedAvg, FedProx, FedNova)}
 """The weighted-mean rules; the robust ones are ``fedvru.server.robust.ROBUST_RULES`` (that module builds on this one)."""
 
 
@@ -209,13 +305,22 @@ def build_strategy(
     trim_fraction: float = 0.1,
     krum_byzantine: int = 1,
     krum_select: int = 1,
+    server_optimizer: str = "sgd",
+    server_beta1: float = 0.9,
+    server_beta2: float = 0.99,
+    server_tau: float = 1e-3,
+    lr_schedule: LearningRateSchedule = LearningRateSchedule(),
 ) -> Strategy:
-    """The named rule; the keyword settings are those of the robust rules, as ServerConfig documents them."""
+    """The named rule with the named server optimiser; the keyword settings are as ServerConfig documents them."""
     from fedvru.server.robust import ROBUST_RULES, RobustSettings  # imported here: robust.py imports this module
 
+    common: dict[str, Any] = dict(
+        server_optimizer=server_optimizer, server_beta1=server_beta1, server_beta2=server_beta2, server_tau=server_tau,
+        lr_schedule=lr_schedule,
+    )
     if name in ROBUST_RULES:
         robust = RobustSettings(trim_fraction, krum_byzantine, krum_select)
-        return ROBUST_RULES[name](settings, server_learning_rate, server_momentum, eval_every, robust=robust)
+        return ROBUST_RULES[name](settings, server_learning_rate, server_momentum, eval_every, robust=robust, **common)
     if name not in STRATEGIES:
         raise ValueError(f"unknown strategy {name!r}; choose one of {', '.join([*STRATEGIES, *ROBUST_RULES])}")
-    return STRATEGIES[name](settings, server_learning_rate, server_momentum, eval_every)
+    return STRATEGIES[name](settings, server_learning_rate, server_momentum, eval_every, **common)

@@ -60,3 +60,8 @@ class ServerTelemetry:
         self.eval_ade = Gauge("fedvru_eval_ade_meters", "Federated evaluation ADE of the last evaluated round", registry=r)
         self.eval_fde = Gauge("fedvru_eval_fde_meters", "Federated evaluation FDE of the last evaluated round", registry=r)
         self.model_version = Gauge("fedvru_model_version", "Version of the current global model", registry=r)
+        self.privacy_epsilon = Gauge(
+            "fedvru_privacy_epsilon",
+            "Client-level DP: epsilon(dp_delta) spent by the committed rounds (RDP accountant); 0 with DP off",
+            registry=r,
+        )

@@ -101,8 +101,6 @@ def check_update_message(update: tensor_pb2.ModelUpdate, reference: Mapping[str,
     for key, value in update.metrics.items():
         if not math.isfinite(value):
             raise _refuse("non_finite", f"metric {key} is NaN or Inf")
-    if update.local_steps < 0:
-        raise _refuse("bad_local_steps", f"local_steps {update.local_steps} is negative")
     seen: set[str] = set()  # names are known and unique, so at most len(reference) + 1 tensors are looked at
     for message in update.tensors:
         _check_tensor_message(message, reference, seen)
@@ -128,6 +126,22 @@ def _check_tensor_message(message: tensor_pb2.Tensor, reference: Mapping[str, to
     if tuple(message.shape) != tuple(expected.shape):
         shown = list(message.shape[:8]) + (["..."] if len(message.shape) > 8 else [])
         raise _refuse("wrong_shape", f"tensor {name} has shape {shown}, the model has {list(expected.shape)}")
+
+
+def check_local_steps(local_steps: int, num_examples: int, local_epochs: int, batch_size: int) -> None:
+    """Refuse a step count no vehicle could have run for this update: FedNova divides a delta by it
+    and scales the round's step by the mean count, so one inflated count would amplify every delta.
+
+    A vehicle that ran no step sends nothing; one runs at most ``local_epochs`` epochs of
+    ⌈windows / batch_size⌉ steps, and each window holds at least one of its ``num_examples`` agents.
+    """
+    most = local_epochs * math.ceil(num_examples / batch_size)
+    if not 1 <= local_steps <= most:
+        raise _refuse(
+            "bad_local_steps",
+            f"local_steps {local_steps} is outside 1..{most} ({local_epochs} epoch(s) of {num_examples} examples "
+            f"in batches of {batch_size})",
+        )
 
 
 def decode_delta(

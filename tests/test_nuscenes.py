@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,8 +81,10 @@ def _annotations(agent: FixtureAgent, sample_tokens: list[str]) -> list[dict[str
     ]
 
 
-def _write_database(dataroot: Path) -> None:
-    """Every table the devkit's constructor loads, with the fields of its schema."""
+def write_database(
+    dataroot: Path, agents: Sequence[FixtureAgent] = AGENTS, version: str = VERSION, location: str = "singapore-onenorth"
+) -> None:
+    """Every table the devkit's constructor loads, with the fields of its schema: one scene of ``agents``."""
     timestamps_us = [START_US + round(time_s * 1e6) for time_s in SAMPLE_TIMES_S]
     samples = [f"sample-{index}" for index in range(NUM_SAMPLES)]
     lidar = [f"lidar-{index}" for index in range(NUM_SAMPLES)]
@@ -100,7 +103,7 @@ def _write_database(dataroot: Path) -> None:
                 "first_annotation_token": f"{agent.token}-{agent.samples[0]}",
                 "last_annotation_token": f"{agent.token}-{agent.samples[-1]}",
             }
-            for agent in AGENTS
+            for agent in agents
         ],
         "sensor": [{"token": "lidar-top", "channel": "LIDAR_TOP", "modality": "lidar"}],
         "calibrated_sensor": [
@@ -122,7 +125,7 @@ def _write_database(dataroot: Path) -> None:
                 "logfile": "n015-2018-07-24-11-22-45+0800",
                 "vehicle": "n015",
                 "date_captured": "2018-07-24",
-                "location": "singapore-onenorth",
+                "location": location,
             }
         ],
         "scene": [
@@ -156,14 +159,14 @@ def _write_database(dataroot: Path) -> None:
             }
             for index, ts in enumerate(timestamps_us)
         ],
-        "sample_annotation": [record for agent in AGENTS for record in _annotations(agent, samples)],
+        "sample_annotation": [record for agent in agents for record in _annotations(agent, samples)],
         "map": [
             {"token": "map-0", "log_tokens": ["log-0"], "category": "semantic_prior", "filename": "maps/fixture.png"}
         ],
     }
-    (dataroot / VERSION).mkdir(parents=True)
+    (dataroot / version).mkdir(parents=True)
     for name, records in tables.items():
-        (dataroot / VERSION / f"{name}.json").write_text(json.dumps(records), encoding="utf-8")
+        (dataroot / version / f"{name}.json").write_text(json.dumps(records), encoding="utf-8")
     (dataroot / "maps").mkdir()
     (dataroot / "maps" / "fixture.png").write_bytes(b"")  # the devkit only checks it exists until drawn
 
@@ -172,7 +175,7 @@ def _write_database(dataroot: Path) -> None:
 def dataroot(tmp_path_factory: pytest.TempPathFactory) -> Path:
     pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit is not installed (the fedvru[nuscenes] extra)")
     root = tmp_path_factory.mktemp("nuscenes")
-    _write_database(root)
+    write_database(root)
     return root
 
 

@@ -1,4 +1,4 @@
-"""SDD loader: box to metric ground point, resampling, lost filtering, labels, errors, real data."""
+"""SDD loader: box centre to metres, resampling, lost filtering, labels, a vehicle's shard, errors, real data."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import pytest
 from fedvru.common.datasets import DatasetProvider, EmptyShardError
 from fedvru.common.sdd import (
     SddError,
-    SddProvider,
     load_sdd_video,
     read_sdd_annotations,
     read_sdd_video,
     sdd_scale,
+    sdd_shard,
 )
 from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN
 
@@ -53,10 +53,10 @@ def _write_video(root: Path, lines: list[str], scene: str = "fixture", video: st
     return path
 
 
-def test_bottom_centre_in_metres_with_image_y_negated(tmp_path: Path) -> None:
+def test_box_centre_in_metres_with_image_y_negated(tmp_path: Path) -> None:
     path = _write_video(tmp_path, ['7 10 20 30 60 0 0 0 0 "Pedestrian"\n'])
     tracks = read_sdd_annotations(path, metres_per_pixel=0.5)
-    np.testing.assert_allclose(tracks.rows, [[0.0, 7.0, 0.5 * 20.0, -0.5 * 60.0]])
+    np.testing.assert_allclose(tracks.rows, [[0.0, 7.0, 0.5 * 20.0, -0.5 * 40.0]])
     assert tracks.labels_by_id == {7: "Pedestrian"}
 
 
@@ -140,24 +140,28 @@ def test_windows_carry_labels_speeds_and_class_filter(tmp_path: Path) -> None:
     assert [window.agent_labels for window in bikers] == [("Biker",), ("Biker",)]
 
 
-def test_provider_splits_by_time_with_labels(tmp_path: Path) -> None:
-    num_frames = 45 * 30  # 45 s: the test fifth (9 s) spans more than one 8 s window
-    _write_video(tmp_path, _walker_lines(1, "Pedestrian", num_frames, 0) + _walker_lines(2, "Biker", num_frames, 1))
-    provider = SddProvider(tmp_path, "fixture", "video0", classes=["Biker"])
+def test_shard_is_a_provider_split_by_track_with_labels(tmp_path: Path) -> None:
+    num_frames = 10 * 30  # 10 s: too short for a time split, enough for windows of every agent
+    lines = [line for track in range(5) for line in _walker_lines(track, "Biker", num_frames, 1 + track)]
+    _write_video(tmp_path, lines + _walker_lines(9, "Pedestrian", num_frames, 1))
+    provider = sdd_shard(tmp_path, 0, 1, classes=["Biker"])
     assert isinstance(provider, DatasetProvider)
-    assert provider.domain == "sdd-fixture"
+    assert provider.domain == "sdd"
     train, test = provider.train_windows(), provider.test_windows()
-    assert train and test
-    assert max(window.start_frame for window in train) < min(window.start_frame for window in test)
-    assert {window.agent_labels for window in train + test} == {("Biker",)}
+    train_ids = {int(agent) for window in train for agent in window.agent_ids}
+    test_ids = {int(agent) for window in test for agent in window.agent_ids}
+    assert (len(train_ids), len(test_ids)) == (4, 1) and not train_ids & test_ids
+    assert {label for window in train + test for label in window.agent_labels or ()} == {"Biker"}
 
 
-def test_provider_rejects_unknown_video_early_and_short_video_on_use(tmp_path: Path) -> None:
+def test_shard_rejects_a_video_without_scale_early_and_too_few_agents_on_use(tmp_path: Path) -> None:
     _write_video(tmp_path, _walker_lines(1, "Pedestrian", 30 * 30, 1))
+    _write_video(tmp_path, [], scene="fixture", video="video9")
     with pytest.raises(SddError, match="unknown video 'video9'"):
-        SddProvider(tmp_path, "fixture", "video9")
-    with pytest.raises(EmptyShardError, match="SDD fixture/video0 yields no test window"):
-        SddProvider(tmp_path, "fixture", "video0").test_windows()
+        sdd_shard(tmp_path, 0, 1)
+    (tmp_path / "fixture" / "video9" / "annotations.txt").unlink()
+    with pytest.raises(EmptyShardError, match=r"SDD .* \(Pedestrian\) yields no test window"):
+        sdd_shard(tmp_path, 0, 1).test_windows()
 
 
 def test_real_death_circle_has_faster_bikers_than_pedestrians() -> None:
