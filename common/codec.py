@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,12 +287,8 @@ def _shape_of(msg: tensor_pb2.Tensor) -> tuple[tuple[int, ...], int]:
     return shape, numel
 
 
-def decode_tensor(msg: tensor_pb2.Tensor, *, require_finite: bool = True) -> torch.Tensor:
-    """A new contiguous CPU tensor from a message, rejecting anything malformed.
-
-    ``require_finite`` also rejects NaN and infinity in floating results: an update that diverged
-    on the client must not poison the aggregate.
-    """
+def _checked_message(msg: tensor_pb2.Tensor) -> tuple[_DTypeSpec, _Codec, tuple[int, ...], int]:
+    """A message's dtype, codec, shape and element count, refusing fields its encoding does not use."""
     spec = _BY_PROTO.get(msg.dtype)
     if spec is None:
         raise _error(msg.name, f"unknown dtype {msg.dtype}")
@@ -301,6 +297,41 @@ def decode_tensor(msg: tensor_pb2.Tensor, *, require_finite: bool = True) -> tor
     if stray:
         raise _error(msg.name, f"{', '.join(stray)} set, which {_encoding_name(msg.encoding)} does not use")
     shape, numel = _shape_of(msg)
+    return spec, codec, shape, numel
+
+
+def decode_concatenated(messages: Sequence[tensor_pb2.Tensor], dtype: torch.dtype) -> torch.Tensor:
+    """The values of several messages of one dtype, flattened and concatenated in order, as one new tensor.
+
+    A server checks and measures a whole update at once this way, in a few operations over the
+    model instead of a few per tensor; RAW messages, the common case, are joined as bytes and
+    converted once.
+    """
+    checked = [_checked_message(msg) for msg in messages]
+    for msg, (spec, _, _, _) in zip(messages, checked):
+        if spec.torch_dtype != dtype:
+            raise _error(msg.name, f"dtype {spec.torch_dtype}, expected {dtype}")
+    spec = _BY_TORCH[dtype]
+    if not messages:
+        return torch.empty(0, dtype=dtype)
+    if all(msg.encoding == tensor_pb2.ENCODING_RAW for msg in messages):
+        for msg, (_, _, _, numel) in zip(messages, checked):
+            if len(msg.data) != numel * spec.wire.itemsize:
+                raise _error(msg.name, f"data is {len(msg.data)} bytes, expected {numel} values of {spec.wire.itemsize} bytes")
+        values = np.frombuffer(b"".join(msg.data for msg in messages), dtype=spec.wire)
+        if dtype is torch.bool and values.view(np.uint8).max(initial=0) > 1:
+            raise CodecError("bool data holds a byte other than 0 or 1")
+        return _from_numpy(values, (values.size,)).view(dtype)
+    return torch.cat([codec.decode(msg, spec, shape, numel).reshape(-1) for msg, (spec, codec, shape, numel) in zip(messages, checked)])
+
+
+def decode_tensor(msg: tensor_pb2.Tensor, *, require_finite: bool = True) -> torch.Tensor:
+    """A new contiguous CPU tensor from a message, rejecting anything malformed.
+
+    ``require_finite`` also rejects NaN and infinity in floating results: an update that diverged
+    on the client must not poison the aggregate.
+    """
+    spec, codec, shape, numel = _checked_message(msg)
     tensor = codec.decode(msg, spec, shape, numel)
     if require_finite and spec.floating and not all_finite(tensor):
         raise _error(msg.name, "decoded values include NaN or infinity")

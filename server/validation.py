@@ -24,7 +24,7 @@ import torch
 from google.protobuf import unknown_fields
 from google.protobuf.message import DecodeError, Message
 
-from fedvru.common.codec import CodecError, all_finite, decode_tensor, dtype_proto
+from fedvru.common.codec import CodecError, all_finite, decode_concatenated, dtype_proto
 from fedvru.proto import tensor_pb2
 from fedvru.server.errors import ErrorKind, RequestRejected
 
@@ -136,22 +136,32 @@ def decode_delta(
     """The update's delta against ``reference``, refused unless finite and of L2 norm <= ``max_l2_norm``.
 
     Call after :func:`check_update_message`: every tensor then has the model's dtype and shape,
-    so decoding allocates exactly one model's worth and the finiteness check runs in the dtype
-    the values are summed in. The norm bound keeps one vehicle's pull on the model bounded and
+    so decoding allocates exactly one model's worth (one flat buffer per dtype, of which the
+    returned tensors are views) and the finiteness check runs in the dtype the values are summed in. The norm bound keeps one vehicle's pull on the model bounded and
     the weighted sum Σ nᵢ·Δᵢ far from overflow.
     """
+    messages = {message.name: message for message in update.tensors}
+    names_by_dtype: dict[torch.dtype, list[str]] = {}
+    for name, tensor in reference.items():
+        names_by_dtype.setdefault(tensor.dtype, []).append(name)
+    flat: dict[torch.dtype, torch.Tensor] = {}
     delta: dict[str, torch.Tensor] = {}
-    for message in update.tensors:
+    for dtype, names in names_by_dtype.items():
         try:
-            tensor = decode_tensor(message, require_finite=False)
+            values = decode_concatenated([messages[name] for name in names], dtype)
         except CodecError as error:
             raise _refuse("malformed_tensor", str(error)) from None
         if update.kind == tensor_pb2.UPDATE_KIND_FULL:
-            tensor = tensor.sub_(reference[message.name])
-        if not all_finite(tensor):
-            raise _refuse("non_finite", f"tensor {message.name} holds NaN or Inf values in the model's {tensor.dtype}")
-        delta[message.name] = tensor
-    norm = l2_norm(delta.values())
+            values.sub_(torch.cat([reference[name].reshape(-1) for name in names]))
+        flat[dtype] = values
+        parts = values.split([reference[name].numel() for name in names])
+        # a tuple of ints: viewing with a torch.Size costs three times as much
+        delta.update((name, part.view(tuple(reference[name].shape))) for name, part in zip(names, parts))
+    norm = l2_norm(flat.values())
+    if not math.isfinite(norm):  # NaN or infinity among the values, which propagate into the norm
+        name = first_non_finite(delta)
+        if name is not None:
+            raise _refuse("non_finite", f"tensor {name} holds NaN or Inf values in the model's {reference[name].dtype}")
     if not norm <= max_l2_norm:
         raise RequestRejected(
             ErrorKind.INVALID_ARGUMENT, "update_norm", f"update has L2 norm {norm:.4g}, above the server's limit of {max_l2_norm:g}"

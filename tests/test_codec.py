@@ -12,6 +12,7 @@ from fedvru.common.codec import (
     MAX_NDIM,
     MAX_NUMEL,
     CodecError,
+    decode_concatenated,
     decode_state,
     decode_tensor,
     encode_state,
@@ -373,6 +374,29 @@ def test_non_finite_decoded_values_are_rejected_unless_allowed(
     with pytest.raises(CodecError, match="^tensor 'w': decoded values include NaN or infinity"):
         decode_tensor(msg)
     assert not torch.isfinite(decode_tensor(msg, require_finite=False)).all()
+
+
+@pytest.mark.parametrize("encodings", [(tensor_pb2.ENCODING_RAW,) * 3, (tensor_pb2.ENCODING_RAW, tensor_pb2.ENCODING_INT8_AFFINE,
+                                                                  tensor_pb2.ENCODING_TOPK_SPARSE)])
+def test_decode_concatenated_equals_the_tensors_decoded_one_by_one(encodings: tuple[int, ...]) -> None:
+    generator = torch.Generator().manual_seed(3)
+    tensors = [torch.randn(shape, generator=generator) for shape in ((4, 5), (7,), (2, 3, 2))]
+    messages = [encode_tensor(f"t{i}", t, e, topk_fraction=0.5) for i, (t, e) in enumerate(zip(tensors, encodings))]
+    joined = decode_concatenated(messages, torch.float32)
+    assert torch.equal(joined, torch.cat([decode_tensor(m).reshape(-1) for m in messages]))
+    joined[0] = 99.0  # a new tensor: it owns its memory, the messages are untouched
+    assert decode_tensor(messages[0]).reshape(-1)[0] != 99.0
+
+
+def test_decode_concatenated_refuses_a_short_tensor_and_a_foreign_dtype() -> None:
+    good = encode_tensor("good", torch.ones(3), tensor_pb2.ENCODING_RAW)
+    short = encode_tensor("short", torch.ones(4), tensor_pb2.ENCODING_RAW)
+    short.data = short.data[:-4]
+    with pytest.raises(CodecError, match="'short'.*12 bytes, expected 4 values"):
+        decode_concatenated([good, short], torch.float32)
+    other = encode_tensor("other", torch.ones(2, dtype=torch.float64), tensor_pb2.ENCODING_RAW)
+    with pytest.raises(CodecError, match="'other'.*float64, expected torch.float32"):
+        decode_concatenated([good, other], torch.float32)
 
 
 def test_decode_state_refuses_repeated_and_empty_names() -> None:
