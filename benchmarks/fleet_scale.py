@@ -17,8 +17,8 @@ connection, and the server's socket count is reported to show it. ``--vehicles-p
 multiplexes K vehicles on one connection instead (HTTP/2 streams) for a lighter fleet process.
 
 Each vehicle does what ``fedvru client`` does, without training: register (at most
-``REGISTER_CONCURRENCY`` registrations in flight), heartbeat at the interval the server answers,
-long-poll PullTask (20 s, the client's default), download the task's model (all chunks, length
+``REGISTER_CONCURRENCY`` registrations in flight), heartbeat after each interval (the one the
+server answers) of quiet and never while a pull is held (``heartbeat_due_in_s``), long-poll PullTask (20 s, the client's default), download the task's model (all chunks, length
 checked; not decoded), upload one small valid delta (seeded N(0, 1e-3) values in the model's
 shapes, raw float32, 100 examples of the 100 registered) as a header chunk and a data chunk, and
 pull again, until the server says the federation finished. A refused or failed call is counted
@@ -26,8 +26,8 @@ by method and status code and the vehicle pulls again after ``RETRY_S``.
 
 Definitions, per fleet size N:
 
-* idle span (``--idle-s``, before any round): N - 1 vehicles registered, heartbeating and holding
-  pulls. Server CPU over it, as a share of one core and per call answered (heartbeats and pulls):
+* idle span (``--idle-s``, before any round): N - 1 vehicles registered, holding pulls (the server
+  counts a held pull as alive, so an idle vehicle sends no heartbeat). Server CPU over it, as a share of one core and per call answered (heartbeats and pulls):
   what merely keeping a fleet connected costs.
 * measured window: from the moment the idle span ends, with N - 1 vehicles registered (the
   server's CPU is sampled before the N-th registration is sent, so before round 1 can open), to
@@ -41,8 +41,8 @@ Definitions, per fleet size N:
 * round time: from the opening of a round to its new model being served, the server's own
   ``publish`` mark; fit time is its ``duration_s`` (open until the close is decided).
 * wait between rounds: from a round's model being served to the next round's opening. The
-  driver opens a round only once N vehicles are connected (heard from within the last
-  ``offline_after_missed_heartbeats`` x ``heartbeat_interval_s``), so heartbeats answered late
+  driver opens a round only once N vehicles are connected (holding a pull, or heard from within
+  the last ``offline_after_missed_heartbeats`` x ``heartbeat_interval_s``), so calls answered late
   show here.
 * vehicle errors: calls that ended with a status instead of an answer, by method and code, up to
   the window's end; those after it (the server lingering and exiting) are counted apart. A call
@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -87,8 +88,8 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Awaitable, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Awaitable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -99,6 +100,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from fedvru.common.codec import encode_state
 from fedvru.common.config import ENV_PREFIX
 from fedvru.common.models import build_model
+from fedvru.common.retry_policy import heartbeat_due_in_s
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.devcerts import DevPki, generate_dev_pki, vehicle_ids
 from fedvru.server.selection import target_count
@@ -140,7 +142,7 @@ R = TypeVar("R")
 
 @dataclass(frozen=True)
 class FleetPlan:
-    vehicles: int  # connected: registered and heartbeating
+    vehicles: int  # connected: registered and holding pulls
     sampled: int  # asked per round
     rounds: int
     idle_s: float  # the idle span before round 1 (0: none)
@@ -461,11 +463,27 @@ class CallFailed(Exception):
         self.details = details
 
 
-@dataclass(frozen=True)
+@dataclass
 class Vehicle:
     vehicle_id: str
     metadata: tuple[tuple[str, str], ...]  # its bearer token
     stub: federation_pb2_grpc.FederationStub
+    # what the heartbeat rule needs, as FederationConnection keeps it
+    last_call_end_s: float = field(default_factory=time.monotonic)
+    pulling: bool = False
+
+    def quiet_for_s(self) -> float:
+        return 0.0 if self.pulling else time.monotonic() - self.last_call_end_s
+
+    @contextlib.contextmanager
+    def calling(self, *, pull: bool = False) -> Iterator[None]:
+        self.pulling = self.pulling or pull
+        try:
+            yield
+        finally:
+            self.last_call_end_s = time.monotonic()
+            if pull:
+                self.pulling = False
 
 
 def update_template() -> tensor_pb2.ModelUpdate:
@@ -574,11 +592,15 @@ class Fleet:
                 return response.heartbeat_interval_ms / 1000.0
 
     async def _heartbeats(self, vehicle: Vehicle, interval_s: float) -> None:
+        """The client's rule: a beat after each interval of quiet, none while a pull is held."""
         request = federation_pb2.HeartbeatRequest(client_id=vehicle.vehicle_id)
         while True:
-            await asyncio.sleep(interval_s)
+            await asyncio.sleep(heartbeat_due_in_s(interval_s, vehicle.quiet_for_s()))
+            if heartbeat_due_in_s(interval_s, vehicle.quiet_for_s()) > 0:
+                continue
             try:
-                await self._counted("Heartbeat", vehicle.stub.Heartbeat(request, metadata=vehicle.metadata, timeout=interval_s))
+                with vehicle.calling():
+                    await self._counted("Heartbeat", vehicle.stub.Heartbeat(request, metadata=vehicle.metadata, timeout=interval_s))
             except CallFailed:
                 pass  # counted; a missed beat is harmless and the next one comes soon
 
@@ -594,7 +616,8 @@ class Fleet:
         self.model_bytes = received
 
     async def _fit(self, vehicle: Vehicle, task: federation_pb2.Task) -> None:
-        await self._counted("DownloadModel", self._download(vehicle, task.model_version))
+        with vehicle.calling():
+            await self._counted("DownloadModel", self._download(vehicle, task.model_version))
         payload = update_payload(task, self._update)
         chunks = (
             federation_pb2.UpdateChunk(
@@ -602,14 +625,16 @@ class Fleet:
             ),
             federation_pb2.UpdateChunk(data=payload),
         )
-        await self._counted("UploadUpdate", vehicle.stub.UploadUpdate(chunks, metadata=vehicle.metadata, timeout=RPC_TIMEOUT_S))
+        with vehicle.calling():
+            await self._counted("UploadUpdate", vehicle.stub.UploadUpdate(chunks, metadata=vehicle.metadata, timeout=RPC_TIMEOUT_S))
 
     async def _pull(self, vehicle: Vehicle) -> bool:
         """One pull and the task it brings; True once the federation finished."""
         request = federation_pb2.PullTaskRequest(client_id=vehicle.vehicle_id, max_wait_ms=int(LONG_POLL_S * 1000))
-        response = await self._counted(
-            "PullTask", vehicle.stub.PullTask(request, metadata=vehicle.metadata, timeout=LONG_POLL_S + RPC_TIMEOUT_S)
-        )
+        with vehicle.calling(pull=True):
+            response = await self._counted(
+                "PullTask", vehicle.stub.PullTask(request, metadata=vehicle.metadata, timeout=LONG_POLL_S + RPC_TIMEOUT_S)
+            )
         if response.federation_finished:
             self._end_window(finished=True)
             return True

@@ -21,6 +21,7 @@ from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
 from fedvru.common.models import TrajectoryModel, build_model
+from fedvru.common.retry_policy import heartbeat_due_in_s
 from fedvru.common.training import LocalTrainingConfig, compute_update, evaluate
 from fedvru.common.windows import SceneWindow
 from fedvru.proto import federation_pb2, tensor_pb2
@@ -112,8 +113,13 @@ class VehicleAgent:
         log.info("registered as %s with %s", self.client_id, self._connection.address)
 
     def _heartbeats(self) -> None:
-        """Beat until ``run`` ends; a refusal naming an unknown client id makes the main loop register again."""
-        while not self._heartbeats_stop.wait(self._heartbeat_interval_s):
+        """Beat after each interval of quiet until ``run`` ends (so only while training, in practice); a refusal
+        naming an unknown client id makes the main loop register again."""
+        while True:
+            if self._heartbeats_stop.wait(heartbeat_due_in_s(self._heartbeat_interval_s, self._connection.quiet_for_s())):
+                return
+            if heartbeat_due_in_s(self._heartbeat_interval_s, self._connection.quiet_for_s()) > 0:
+                continue  # heard from, or pulling, meanwhile
             try:
                 self._connection.heartbeat(self.client_id)
             except ServerRefused as refusal:

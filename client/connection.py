@@ -139,17 +139,39 @@ class FederationConnection:
         self._chunk_bytes = chunk_bytes
         self._clock = clock
         self._next_unreachable_warning_s = 0.0
+        # When a call last ended and whether a task pull is open: the heartbeat thread reads them.
+        self._contact_lock = threading.Lock()
+        self._last_call_end_s = clock()
+        self._pull_open = False
         self.address = address
 
     def close(self) -> None:
         self._channel.close()
 
-    def _with_retries(self, what: str, call: Callable[[], R]) -> R:
+    def quiet_for_s(self) -> float:
+        """Seconds since a call to the server last ended; 0 while a task pull is open (the server holds it as alive)."""
+        with self._contact_lock:
+            return 0.0 if self._pull_open else max(0.0, self._clock() - self._last_call_end_s)
+
+    def _attempt(self, call: Callable[[], R], *, pull: bool = False) -> R:
+        """One call, noting when it ended (answered or not)."""
+        if pull:
+            with self._contact_lock:
+                self._pull_open = True
+        try:
+            return call()
+        finally:
+            with self._contact_lock:
+                self._last_call_end_s = self._clock()
+                if pull:
+                    self._pull_open = False
+
+    def _with_retries(self, what: str, call: Callable[[], R], *, pull: bool = False) -> R:
         while True:
             if self._stop.is_set():
                 raise Stopped()
             try:
-                result = call()
+                result = self._attempt(call, pull=pull)
             except grpc.RpcError as error:
                 _raise_if_refused(error)
                 self._wait_to_retry(what, error)
@@ -184,7 +206,9 @@ class FederationConnection:
         A refusal is raised: it may say the server no longer knows this client id.
         """
         try:
-            self._stub.Heartbeat(federation_pb2.HeartbeatRequest(client_id=client_id), timeout=self._rpc_timeout_s)
+            self._attempt(
+                lambda: self._stub.Heartbeat(federation_pb2.HeartbeatRequest(client_id=client_id), timeout=self._rpc_timeout_s)
+            )
         except grpc.RpcError as error:
             _raise_if_refused(error)
             log.debug("heartbeat failed: %s", error.code().name)
@@ -195,7 +219,7 @@ class FederationConnection:
     def pull_task(self, client_id: str, max_wait_s: float) -> federation_pb2.PullTaskResponse:
         request = federation_pb2.PullTaskRequest(client_id=client_id, max_wait_ms=int(max_wait_s * 1000))
         return self._with_retries(
-            "pull", lambda: self._stub.PullTask(request, timeout=max_wait_s + self._rpc_timeout_s)
+            "pull", lambda: self._stub.PullTask(request, timeout=max_wait_s + self._rpc_timeout_s), pull=True
         )
 
     def download_model(self, client_id: str, version: int) -> bytes:

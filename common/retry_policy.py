@@ -17,6 +17,16 @@ DEFAULT_RPC_TIMEOUT_S = 30.0
 GRPC_RECONNECT_JITTER = 0.2
 
 
+def heartbeat_due_in_s(interval_s: float, quiet_for_s: float) -> float:
+    """How long until a vehicle must send a heartbeat: one interval after the server last heard from it.
+
+    The server counts every call as a sign of life, and a task pull it holds open for as long as
+    it is held (``quiet_for_s`` is 0 then), so a waiting vehicle sends none and a training one
+    one per interval. A fleet of idle vehicles costs the server its pulls, not pulls plus beats.
+    """
+    return max(0.0, interval_s - quiet_for_s)
+
+
 def grpc_reconnect_options(initial_backoff_s: float, max_backoff_s: float) -> list[tuple[str, int]]:
     """Channel options bounding gRPC's own reconnect backoff by the vehicle's retry settings.
 

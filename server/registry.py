@@ -1,8 +1,11 @@
 """Who is in the fleet and who is connected, at O(1) per request whatever the fleet's size.
 
-A fleet is thousands of vehicles that mostly wait. A heartbeat moves its vehicle to the end of
+A fleet is thousands of vehicles that mostly wait. Any call from a vehicle moves it to the end of
 an insertion-ordered map of last-seen times, so the map stays sorted by time; vehicles silent
-for longer than the window fall off its front when anyone asks how many are connected. Nothing
+for longer than the window fall off its front when anyone asks how many are connected. A vehicle
+whose task pull the server holds is alive for as long as it is held: it is stamped again instead
+of falling off, so a waiting vehicle needs no heartbeat at all (the vehicles' rule,
+``fedvru.common.retry_policy.heartbeat_due_in_s``, sends one only after an interval of quiet). Nothing
 per request scans the fleet; only a round's sampling lists the connected vehicles, once per round.
 """
 
@@ -31,6 +34,7 @@ class FleetRegistry:
         self._clock = clock
         self._on_arrival = on_arrival
         self._last_seen: OrderedDict[str, float] = OrderedDict()
+        self._pulls_held: dict[str, int] = {}  # vehicle -> its pulls the server is holding open
         self._lock = threading.Lock()
 
     def get(self, client_id: str) -> ClientRecord | None:
@@ -47,6 +51,20 @@ class FleetRegistry:
             self._clients.pop(client_id, None)
             self._last_seen.pop(client_id, None)
 
+    def hold(self, client_id: str) -> None:
+        """The server holds a pull of this vehicle open: it is connected until :meth:`release`."""
+        with self._lock:
+            self._pulls_held[client_id] = self._pulls_held.get(client_id, 0) + 1
+        self.touch(client_id)
+
+    def release(self, client_id: str) -> None:
+        """A held pull ended (answered, timed out or cancelled); the vehicle was heard from now."""
+        with self._lock:
+            held = self._pulls_held.pop(client_id, 0) - 1
+            if held > 0:
+                self._pulls_held[client_id] = held
+        self.touch(client_id)
+
     def touch(self, client_id: str) -> None:
         """The vehicle was heard from now."""
         with self._lock:
@@ -58,12 +76,17 @@ class FleetRegistry:
             self._on_arrival()
 
     def _expire(self) -> None:
-        cutoff = self._clock() - self._window_s
+        now = self._clock()
+        cutoff = now - self._window_s
         while self._last_seen:
             client_id, seen = next(iter(self._last_seen.items()))
             if seen >= cutoff:
                 return
-            del self._last_seen[client_id]
+            if client_id in self._pulls_held:  # waiting on a held pull: alive, stamped now, to the back
+                self._last_seen[client_id] = now
+                self._last_seen.move_to_end(client_id)
+            else:
+                del self._last_seen[client_id]
 
     def connected_count(self) -> int:
         with self._lock:

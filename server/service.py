@@ -277,15 +277,18 @@ class FederationService:
         """Have ``wake`` called (with the lock held: it must only schedule) when this client has news.
 
         One waiter per client: a newer pull replaces an older one, which then times out on its
-        own. Returns the unsubscribe function.
+        own. A subscribed client counts as connected (it is waiting on a held pull) until it
+        unsubscribes. Returns the unsubscribe function; call it once.
         """
         with self.lock:
             self._subscribers[client_id] = wake
+        self.registry.hold(client_id)
 
         def unsubscribe() -> None:
             with self.lock:
                 if self._subscribers.get(client_id) is wake:
                     del self._subscribers[client_id]
+            self.registry.release(client_id)
 
         return unsubscribe
 
@@ -306,6 +309,7 @@ class FederationService:
     def model_payload(self, client_id: str, version: int) -> bytes:
         """The serialized ModelState of the current global model (raw tensors)."""
         self._require_client(client_id)
+        self.registry.touch(client_id)
         with self.lock:
             model = self.model
             if version != model.version:
@@ -386,6 +390,7 @@ class FederationService:
         task: TaskRecord | None = None
         try:
             client = self._require_client(client_id)
+            self.registry.touch(client_id)
             if len(payload) > self.max_update_bytes:
                 raise _reject(
                     ErrorKind.RESOURCE_EXHAUSTED,

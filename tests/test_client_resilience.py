@@ -148,6 +148,9 @@ class ScriptedConnection:
     def heartbeat(self, client_id: str) -> None:
         self._maybe_refuse("heartbeat")
 
+    def quiet_for_s(self) -> float:
+        return 1.0  # always due: a beat per interval, as from a vehicle that is training
+
     def pull_task(self, client_id: str, max_wait_s: float) -> federation_pb2.PullTaskResponse:
         self._maybe_refuse("pull")
         return self._pulls.pop(0)
@@ -305,22 +308,54 @@ class Unreachable(grpc.RpcError):
 
 
 class ReachableAfter:
-    """A Register stub failing with UNAVAILABLE ``failures`` times before it answers."""
+    """A Register stub failing with UNAVAILABLE ``failures`` times before it answers, each attempt taking 10 s."""
 
     def __init__(self, failures: int) -> None:
         self._failures = failures
+        self.now_s = 0.0
 
     def Register(self, request: federation_pb2.RegisterRequest, timeout: float) -> federation_pb2.RegisterResponse:
+        self.now_s += 10.0
         if self._failures:
             self._failures -= 1
             raise Unreachable()
         return federation_pb2.RegisterResponse(client_id="vehicle-0")
 
 
+class HeldPull:
+    """A PullTask stub that records how quiet its connection reports itself while the pull is open."""
+
+    def __init__(self, connection: FederationConnection, clock: list[float]) -> None:
+        self._connection = connection
+        self._clock = clock
+        self.quiet_while_open_s = -1.0
+
+    def PullTask(self, request: federation_pb2.PullTaskRequest, timeout: float) -> federation_pb2.PullTaskResponse:
+        self._clock[0] += 20.0  # the server held the pull 20 s
+        self.quiet_while_open_s = self._connection.quiet_for_s()
+        return federation_pb2.PullTaskResponse(retry_after_ms=10)
+
+
+def test_a_connection_is_never_quiet_while_a_pull_is_held_and_quiet_from_the_end_of_its_last_call() -> None:
+    now_s = [0.0]
+    connection = connection_to("127.0.0.1:5999", threading.Event(), clock=lambda: now_s[0])
+    stub = HeldPull(connection, now_s)
+    connection._stub = stub  # type: ignore[assignment]
+    try:
+        now_s[0] = 30.0
+        assert connection.quiet_for_s() == 30.0  # nothing since the channel opened at 0 s
+        connection.pull_task("vehicle-0", max_wait_s=20.0)
+        assert stub.quiet_while_open_s == 0.0  # the server counts a held pull as alive: no heartbeat due
+        now_s[0] += 4.0
+        assert connection.quiet_for_s() == 4.0  # from the pull's end at 50 s
+    finally:
+        connection.close()
+
+
 def test_an_unreachable_server_is_named_at_the_first_failure_then_every_30_s(caplog: pytest.LogCaptureFixture) -> None:
-    ten_s_per_failure = iter(range(0, 10_000, 10))
-    connection = connection_to("127.0.0.1:5999", threading.Event(), clock=lambda: float(next(ten_s_per_failure)))
-    connection._stub = ReachableAfter(failures=11)  # type: ignore[assignment]
+    stub = ReachableAfter(failures=11)
+    connection = connection_to("127.0.0.1:5999", threading.Event(), clock=lambda: stub.now_s)
+    connection._stub = stub  # type: ignore[assignment]
     try:
         with caplog.at_level(logging.DEBUG, logger="fedvru.client.connection"):
             connection.register(federation_pb2.RegisterRequest())
