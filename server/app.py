@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import gc
 import logging
 import socket
 import threading
@@ -48,6 +49,10 @@ log = logging.getLogger(__name__)
 
 SERVICE_NAME = "fedvru.v1.Federation"
 GRPC_MESSAGE_LIMIT_BYTES = 16 << 20
+# Allocations between young-generation collections (CPython's default: 700). Each call of a
+# thousand-vehicle fleet allocates hundreds of short-lived objects, so the default collects
+# hundreds of times a second, and every tenth of those walks the middle generation too.
+GC_YOUNG_THRESHOLD = 50_000
 
 
 def fit_settings(config: ServerConfig) -> ClientFitSettings:
@@ -314,9 +319,22 @@ def start_server(config: ServerConfig) -> RunningServer:
     )
 
 
+def _tune_garbage_collector() -> None:
+    """Collect less often, and never walk what start-up built (modules, model, configuration).
+
+    Reference counting frees almost everything a request allocates; the cycle collector only
+    has to find cycles, so a server can afford to run it rarely. ``gc.freeze`` moves every
+    object alive now out of the collector's generations for good.
+    """
+    gc.freeze()
+    _, middle, old = gc.get_threshold()
+    gc.set_threshold(GC_YOUNG_THRESHOLD, middle, old)
+
+
 def serve(config: ServerConfig) -> int:
     """Run until the configured rounds are done (then let clients learn it) or until interrupted."""
     server = start_server(config)
+    _tune_garbage_collector()
     try:
         while not server.wait_finished(1.0):
             pass

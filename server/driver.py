@@ -79,7 +79,8 @@ class RoundDriver:
         with service.lock:
             while True:
                 # the O(1) count first: the O(connected) list only once it can be enough
-                if service.registry.connected_count() >= config.min_available_clients:
+                connected = service.registry.connected_count()
+                if connected >= config.min_available_clients:
                     candidates = self._fit_candidates()
                     if len(candidates) >= config.min_available_clients:
                         break
@@ -90,7 +91,8 @@ class RoundDriver:
                     self._telemetry.availability_timeouts.inc()
                     log.warning(
                         "only %d of %d required clients available after %.0f s; still waiting",
-                        len(candidates), config.min_available_clients, config.min_available_timeout_s,
+                        len(candidates) if connected >= config.min_available_clients else connected,
+                        config.min_available_clients, config.min_available_timeout_s,
                     )
                     return
                 service.lock.wait(min(remaining_s, _WAIT_SLICE_S))
