@@ -56,3 +56,17 @@ def test_tracking_speed_checks_every_sequence_against_the_reference(tmp_path: Pa
     report = json.loads((tmp_path / "tracking_speed.json").read_text())
     assert len(report["sequences"]) == 11 and report["all_identical"]
     assert report["total_frames"] == 5500 and report["fps"] > 0
+
+
+@pytest.mark.timeout(300)
+def test_startup_benchmark_times_help_a_fresh_server_and_a_restart(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "benchmarks" / "startup.py"), "--repeats", "1", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=290, cwd=REPO_ROOT,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((tmp_path / "startup.json").read_text())
+    assert set(report["figures"]) == {"help", "server_serving", "server_restart"}
+    for spread in report["figures"].values():
+        assert len(spread["runs_s"]) == 1 and 0 < spread["median_s"] == spread["max_s"] < 60
+    assert set(report["goals"]) == {"fedvru --help < 1 s", "server serving within 2 s of launch"}
