@@ -9,8 +9,7 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import DEFAULT_INITIAL_BACKOFF_S, DEFAULT_MAX_BACKOFF_S, DEFAULT_RPC_TIMEOUT_S
-from fedvru.perception.detection import DetectorKind
-from fedvru.perception.pipeline import SourceKind
+from fedvru.perception.kinds import DetectorKind, SourceKind
 
 # The token is read from a file or from this variable, never from a setting, so that it shows
 # neither in ``ps`` (a flag) nor in the repr of the config.

@@ -22,13 +22,13 @@ import sys
 from pathlib import Path
 from typing import get_args
 
-from fedvru.perception.detection import Backend, DetectorKind, DetectorSpec
+from fedvru.perception.detection import Backend, DetectorSpec
 from fedvru.perception.emulation import EmulatorConfig
+from fedvru.perception.kinds import SOURCE_KINDS, DetectorKind
 from fedvru.perception.pipeline import (
     ETHUCY_VIDEO_FPS,
     PERCEPTION_SORT_CONFIG,
     PREVIEW_MODES,
-    SOURCE_KINDS,
     VRU_LABELS,
     PerceptionConfig,
     detector_spec,

@@ -36,6 +36,7 @@ from typing import Literal, Protocol
 import cv2
 import numpy as np
 
+from fedvru.perception.kinds import DetectorKind
 from fedvru.perception.sort import iou_matrix
 
 COCO_PERSON = 0
@@ -63,7 +64,6 @@ HOG_MARGIN_Y_FRAC = 16 / 128
 CYCLIST_MIN_OVERLAP = 0.3  # intersection / the smaller box's area (side and front views give ~0.5–0.7)
 CYCLIST_MAX_CENTRE_OFFSET_FRAC = 0.4  # |person cx − bicycle cx| / bicycle width
 
-DetectorKind = Literal["onnx", "darknet", "hog"]
 Backend = Literal["opencv", "onnxruntime"]
 
 

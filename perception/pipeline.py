@@ -64,6 +64,7 @@ from fedvru.perception.detection import (
     load_detector,
 )
 from fedvru.perception.emulation import EmulatedFrame, EmulatorConfig, emulate_from_world, image_points
+from fedvru.perception.kinds import SOURCE_KINDS, SourceKind
 from fedvru.perception.mot import TrackRow, read_mot_detections
 from fedvru.perception.sort import SortConfig, SortFrame, SortTracker
 from fedvru.perception.trajectories import (
@@ -81,8 +82,6 @@ VRU_LABELS: tuple[str, ...] = (PEDESTRIAN, CYCLIST)
 IMAGE_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff")
 ETHUCY_VIDEO_FPS = 25.0  # ETH/UCY number their annotations by the frames of 25 frames/s videos
 
-SourceKind = Literal["video", "camera", "images", "det", "emulated"]
-SOURCE_KINDS: tuple[SourceKind, ...] = ("video", "camera", "images", "det", "emulated")
 Units = Literal["m", "px"]
 PreviewMode = Literal["video", "frames", "none"]
 PREVIEW_MODES: tuple[PreviewMode, ...] = ("video", "frames", "none")
