@@ -193,6 +193,21 @@ class EventLoopThread:
         return self.run(call())
 
     def close(self) -> None:
+        """Cancel what still runs on the loop (gRPC's own tasks after its server stopped), then stop it.
+
+        Stopping a loop with tasks pending destroys them mid-flight, which asyncio reports as an
+        error at exit ("Task was destroyed but it is pending").
+        """
+
+        async def cancel_the_rest() -> None:
+            rest = [task for task in asyncio.all_tasks() if task is not asyncio.current_task()]
+            for task in rest:
+                task.cancel()
+            await asyncio.gather(*rest, return_exceptions=True)
+            await asyncio.get_running_loop().shutdown_asyncgens()
+
+        if self._thread.is_alive():
+            self.run(cancel_the_rest())
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join()
         self.loop.close()
