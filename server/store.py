@@ -104,12 +104,13 @@ class EvaluationRecord:
 
 
 @dataclass
-class _JournalWrite:
-    task: TaskRecord
-    update: AcceptedUpdate
-    slot: int
+class _QueuedRow:
+    """One row a caller waits to see committed, in a transaction it may share with others."""
+
+    statement: str
+    params: tuple[object, ...]
     done: bool = False
-    error: BaseException | None = None
+    error: sqlite3.Error | None = None
 
 
 @dataclass
@@ -145,9 +146,9 @@ class StateStore:
         for folder in (self._models_dir, self._updates_dir):
             folder.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
-        self._journal_cond = threading.Condition()
-        self._journal_pending: list[_JournalWrite] = []
-        self._journal_flushing = False
+        self._group_cond = threading.Condition()
+        self._group_pending: list[_QueuedRow] = []
+        self._group_flushing = False
         self._db = sqlite3.connect(self.state_dir / "federation.sqlite3", check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
@@ -256,20 +257,20 @@ class StateStore:
     # -- clients ------------------------------------------------------------------------
 
     def save_client(self, client: ClientRecord) -> None:
-        with self._transaction() as db:
-            db.execute(
-                "INSERT INTO clients VALUES (?, ?, ?, ?, ?, ?, 0) ON CONFLICT(client_id) DO UPDATE SET "
-                "num_train_examples=excluded.num_train_examples, num_test_examples=excluded.num_test_examples, "
-                "domain=excluded.domain, encodings=excluded.encodings, left=0",
-                (
-                    client.client_id,
-                    client.num_train_examples,
-                    client.num_test_examples,
-                    client.domain,
-                    json.dumps(list(client.encodings)),
-                    time.time(),
-                ),
-            )
+        """Durable on return; registrations arriving together share one commit (a fleet registers at once)."""
+        self._commit_grouped(
+            "INSERT INTO clients VALUES (?, ?, ?, ?, ?, ?, 0) ON CONFLICT(client_id) DO UPDATE SET "
+            "num_train_examples=excluded.num_train_examples, num_test_examples=excluded.num_test_examples, "
+            "domain=excluded.domain, encodings=excluded.encodings, left=0",
+            (
+                client.client_id,
+                client.num_train_examples,
+                client.num_test_examples,
+                client.domain,
+                json.dumps(list(client.encodings)),
+                time.time(),
+            ),
+        )
 
     def mark_left(self, client_id: str) -> None:
         with self._transaction() as db:
@@ -349,45 +350,53 @@ class StateStore:
     def journal_update(self, task: TaskRecord, update: AcceptedUpdate, payload: bytes) -> None:
         """Make an accepted update durable: once this returns it survives any crash.
 
-        The payload goes into a free slot from the caller's thread; rows of callers arriving
-        while a commit is under way queue up, and the next writer commits the whole queue in one
-        transaction, so ten simultaneous uploads share one database fsync.
+        The payload goes into a free slot from the caller's thread, then its row is committed
+        with whatever other rows are waiting (:meth:`_commit_grouped`), so ten simultaneous
+        uploads share one database fsync.
         """
         slot = self._slots.take()
         try:
             self._slots.write(slot, payload)
+            self._commit_grouped(
+                "INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (task.task_id, task.client_id, task.round, task.attempt, update.num_examples, update.train_loss,
+                 update.bytes_up, time.time(), slot),
+            )
         except BaseException:
             self._slots.release([slot])
             raise
-        entry = _JournalWrite(task, update, slot)
-        with self._journal_cond:
-            self._journal_pending.append(entry)
+
+    def _commit_grouped(self, statement: str, params: tuple[object, ...]) -> None:
+        """Commit one row, durably, in a transaction shared with the rows of concurrent callers (group commit).
+
+        Rows of callers arriving while a commit is under way queue up, and the next caller to
+        find no commit running commits the whole queue at once: one fsync for all of them. A
+        failed transaction fails every row in it.
+        """
+        entry = _QueuedRow(statement, params)
+        with self._group_cond:
+            self._group_pending.append(entry)
             while not entry.done:
-                if self._journal_flushing:
-                    self._journal_cond.wait()
+                if self._group_flushing:
+                    self._group_cond.wait()
                     continue
-                batch, self._journal_pending = self._journal_pending, []
-                self._journal_flushing = True
-                self._journal_cond.release()
+                batch, self._group_pending = self._group_pending, []
+                self._group_flushing = True
+                self._group_cond.release()
                 try:
-                    self._write_journal_batch(batch)
+                    self._write_group(batch)
                 finally:
-                    self._journal_cond.acquire()
-                    self._journal_flushing = False
-                    self._journal_cond.notify_all()
+                    self._group_cond.acquire()
+                    self._group_flushing = False
+                    self._group_cond.notify_all()
         if entry.error is not None:
-            self._slots.release([slot])
             raise entry.error
 
-    def _write_journal_batch(self, batch: list[_JournalWrite]) -> None:
-        rows = [
-            (e.task.task_id, e.task.client_id, e.task.round, e.task.attempt, e.update.num_examples,
-             e.update.train_loss, e.update.bytes_up, time.time(), e.slot)
-            for e in batch
-        ]
+    def _write_group(self, batch: list[_QueuedRow]) -> None:
         try:
             with self._transaction() as db:
-                db.executemany("INSERT INTO updates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                for entry in batch:
+                    db.execute(entry.statement, entry.params)
         except sqlite3.Error as error:
             for entry in batch:
                 entry.error = error

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sqlite3
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from fedvru.server.store import (
     PHASE_DONE,
     PHASE_FIT,
     AcceptedUpdate,
+    ClientRecord,
     RoundRecord,
     StateStore,
     TaskRecord,
@@ -110,3 +112,19 @@ def test_model_versions_live_in_a_ring_of_files_and_the_latest_survives_a_restar
     assert restarted.strategy_state(0) == {}
     with pytest.raises(RuntimeError, match="model version 2 was overwritten"):
         restarted.model_file_bytes(2)
+
+
+def test_registrations_and_journal_rows_committed_together_are_all_durable(tmp_path: Path) -> None:
+    store = StateStore(tmp_path)
+    _, tasks = _open_fit_round(store, 1, 20)
+    vehicles = [ClientRecord(f"v{i}", i + 1, 0, "d", (1,)) for i in range(60)]
+    with ThreadPoolExecutor(8) as pool:  # rows queue up behind each other's commits and share them
+        futures = [pool.submit(store.save_client, vehicle) for vehicle in vehicles]
+        futures += [pool.submit(_journal, store, task, task.task_id.encode()) for task in tasks]
+        for future in futures:
+            future.result()
+    store.close()
+    restarted = StateStore(tmp_path)
+    assert restarted.clients() == {vehicle.client_id: vehicle for vehicle in vehicles}
+    assert sorted(u.task_id for u in restarted.accepted_updates(1, 1)) == sorted(t.task_id for t in tasks)
+    assert all(restarted.update_payload(t.task_id) == t.task_id.encode() for t in tasks)
