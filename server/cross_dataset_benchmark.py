@@ -25,7 +25,7 @@ import argparse
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -38,22 +38,19 @@ from fedvru.common.windows import SceneWindow
 from fedvru.server.trajectory_benchmark import (
     FOLDS,
     FoldData,
-    RunRecord,
     RunSettings,
     Stats,
     TrainingPlan,
     add_training_arguments,
-    by_unit_and_seed,
     command_line,
     markdown_table,
     merged_seed_results,
-    plot_curves,
     run_units,
     seed_statistics,
     selection_table,
     training_from_args,
     with_groups,
-    write_json,
+    write_run_files,
 )
 
 SUMMARY = __doc__.splitlines()[0]
@@ -166,20 +163,8 @@ def run_cross_dataset(plan: CrossDatasetPlan, command: str) -> dict[str, Stats]:
             seed_statistics({s: with_groups(r.deterministic, groups) for s, r in per_seed.items()}), rows)
         best_of_k[experiment.name] = _in_order(seed_statistics({s: with_groups(r.best_of_k, groups) for s, r in per_seed.items()}), rows)
     merged = merged_seed_results(by_seed, [experiment.name for experiment in plan.experiments])
-    curves = by_unit_and_seed(merged, "curves")
-    selected = by_unit_and_seed(merged, "selected")
-    if curves:
-        plot_curves(curves, plan.run.out_dir / "plots" / "federated_curves.png")
-    record = RunRecord(command, time.perf_counter() - started, plan.run.seeds, plan.training.model)
+    record, selected = write_run_files(plan, plan.training, plan.run, command, started, deterministic, best_of_k, merged)
     out = plan.run.out_dir
-    write_json(out / "results.json", deterministic)
-    if plan.training.best_of > 1:
-        write_json(out / f"results_best_of_{plan.training.best_of}.json", best_of_k)
-    write_json(out / "curves.json", curves)
-    write_json(out / "selected.json", selected)
-    write_json(out / "run.json", {"command": command, "wall_time_s": record.wall_time_s,
-                                  "plan": {"roots": {k: str(v) for k, v in asdict(plan.roots).items()},
-                                           "training": asdict(plan.training), "run": {k: str(v) for k, v in asdict(plan.run).items()}}})
     titles = {IN_DOMAIN: "In-domain: every client trains, each client's test agents scored",
               CROSS_DOMAIN: "Cross-domain: ETH/UCY clients train, the other datasets' clients scored"}
     markdown = ["# Cross-dataset benchmark (a client per ETH/UCY scene, SDD video, nuScenes city)\n"]

@@ -535,6 +535,30 @@ class BenchmarkPlan:
     scenes: tuple[str, ...] = FOLDS
 
 
+def write_run_files(
+    plan: object, training: TrainingPlan, run: RunSettings, command: str, started_s: float,
+    deterministic: Mapping[str, object], best_of_k: Mapping[str, object], per_seed: Mapping[int, SeedResults],
+) -> tuple[RunRecord, dict[str, dict[str, dict[int, object]]]]:
+    """What every suite writes beside its tables: results, best-of-k, curves (and their plot), selection, run.
+
+    Returns the record that goes beside each table and the epochs / rounds kept.
+    """
+    curves = by_unit_and_seed(per_seed, "curves")
+    selected = by_unit_and_seed(per_seed, "selected")
+    if curves:
+        plot_curves(curves, run.out_dir / "plots" / "federated_curves.png")
+    record = RunRecord(command, time.perf_counter() - started_s, run.seeds, training.model)
+    out = run.out_dir
+    write_json(out / "results.json", deterministic)
+    if training.best_of > 1:
+        write_json(out / f"results_best_of_{training.best_of}.json", best_of_k)
+    write_json(out / "curves.json", curves)
+    write_json(out / "selected.json", selected)
+    write_json(out / "run.json", {"command": record.command, "wall_time_s": record.wall_time_s,
+                                  "plan": json.loads(json.dumps(asdict(plan), default=str))})  # type: ignore[call-overload]
+    return record, selected
+
+
 def run_benchmark(plan: BenchmarkPlan, command: str) -> Stats:
     """All folds and seeds; writes results(.json|.md), results_best_of_{k}.json, curves, selection, plots."""
     started = time.perf_counter()
@@ -545,19 +569,8 @@ def run_benchmark(plan: BenchmarkPlan, command: str) -> Stats:
     groups = {"avg": plan.scenes}
     deterministic = seed_statistics({seed: with_groups(r.deterministic, groups) for seed, r in per_seed.items()})
     best_of_k = seed_statistics({seed: with_groups(r.best_of_k, groups) for seed, r in per_seed.items()})
-    curves = by_unit_and_seed(per_seed, "curves")
-    selected = by_unit_and_seed(per_seed, "selected")
-    if curves:
-        plot_curves(curves, plan.run.out_dir / "plots" / "federated_curves.png")
-    record = RunRecord(command, time.perf_counter() - started, plan.run.seeds, plan.training.model)
+    record, selected = write_run_files(plan, plan.training, plan.run, command, started, deterministic, best_of_k, per_seed)
     out = plan.run.out_dir
-    write_json(out / "results.json", deterministic)
-    if plan.training.best_of > 1:
-        write_json(out / f"results_best_of_{plan.training.best_of}.json", best_of_k)
-    write_json(out / "curves.json", curves)
-    write_json(out / "selected.json", selected)
-    write_json(out / "run.json", {"command": record.command, "wall_time_s": record.wall_time_s,
-                                  "plan": json.loads(json.dumps(asdict(plan), default=str))})
     published_figures = {s: PUBLISHED_SLSTM[s] for s in plan.scenes}
     published_avg = (statistics.fmean(a for a, _ in published_figures.values()),
                      statistics.fmean(f for _, f in published_figures.values()))
