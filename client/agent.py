@@ -1,5 +1,8 @@
 """The vehicle agent: register, long-poll for tasks, train or evaluate locally, report back.
 
+Each round takes the provider's windows as they are then, so a vehicle that keeps perceiving
+trains on what it has seen so far; when their number changes the vehicle registers again with
+the new counts (the server weighs an update by them and refuses more than were registered).
 Only model updates and aggregate metrics leave the vehicle; its trajectories never do, nor do its
 local optimiser's buffers or its top-k residual, which stay in its memory between rounds.
 """
@@ -87,8 +90,9 @@ class VehicleAgent:
         self._connection = connection
         self._stop = stop
         self._rng = rng if rng is not None else random.Random()
-        self._train_windows: list[SceneWindow] = provider.train_windows()
-        self._test_windows: list[SceneWindow] = provider.test_windows()
+        self._train_windows: list[SceneWindow] = []  # as registered: what the next task works on
+        self._test_windows: list[SceneWindow] = []
+        self._registered_counts: tuple[int, int] | None = None
         self._global: GlobalModel | None = None
         self._optimizer_memory = OptimizerMemory()  # used when the server says keep_client_optimizer_state
         self._error_feedback = TopkErrorFeedback()
@@ -105,13 +109,19 @@ class VehicleAgent:
     def _id_path(self) -> Path:
         return self.config.state_dir / CLIENT_ID_FILE
 
+    def _take_windows(self) -> tuple[int, int]:
+        """The provider's windows now, and their train and test example counts."""
+        self._train_windows, self._test_windows = self._provider.train_windows(), self._provider.test_windows()
+        return sum(w.num_agents for w in self._train_windows), sum(w.num_agents for w in self._test_windows)
+
     def register(self) -> None:
         stored = self._id_path().read_text().strip() if self._id_path().exists() else ""
+        counts = self._take_windows()
         response = self._connection.register(
             federation_pb2.RegisterRequest(
                 client_id=stored,
-                num_train_examples=sum(w.num_agents for w in self._train_windows),
-                num_test_examples=sum(w.num_agents for w in self._test_windows),
+                num_train_examples=counts[0],
+                num_test_examples=counts[1],
                 domain=self._provider.domain,
                 supported_encodings=[e for e in tensor_pb2.Encoding.values() if e != tensor_pb2.ENCODING_UNSPECIFIED],
             )
@@ -120,6 +130,7 @@ class VehicleAgent:
             self.config.state_dir.mkdir(parents=True, exist_ok=True)
             atomic_write(self._id_path(), response.client_id.encode())
         self.client_id = response.client_id
+        self._registered_counts = counts
         self._heartbeat_interval_s = max(0.1, response.heartbeat_interval_ms / 1000.0)
         log.info("registered as %s with %s", self.client_id, self._connection.address)
 
@@ -166,11 +177,14 @@ class VehicleAgent:
                 heartbeats.join()
 
     def take_part(self) -> bool:
-        """Pull one task and do it (registering again first if the server forgot this client id); True once the
-        federation has finished."""
+        """Pull one task and do it (registering again first if the server forgot this client id or the vehicle's
+        data changed); True once the federation has finished."""
         if self._forgotten.is_set():
             self._forgotten.clear()
             log.warning("the server does not know client id %s; registering again", self.client_id)
+            self.register()
+        elif (counts := self._take_windows()) != self._registered_counts:
+            log.info("the vehicle's data changed to %d train / %d test examples; registering them", *counts)
             self.register()
         task: federation_pb2.Task | None = None
         try:
@@ -236,6 +250,10 @@ class VehicleAgent:
             log.warning("round %d: dropped task %s: unknown client optimizer %d", task.round, task.task_id, settings.client_optimizer)
             self._finished_tasks.add(task.task_id)
             return
+        if not self._train_windows:
+            log.info("round %d: no training window seen yet; nothing sent", task.round)
+            self._finished_tasks.add(task.task_id)
+            return
         if not settings.keep_client_optimizer_state:
             self._optimizer_memory = OptimizerMemory()
         local = compute_update(
@@ -298,6 +316,10 @@ class VehicleAgent:
         self._finished_tasks.add(task.task_id)
 
     def _evaluate(self, task: federation_pb2.Task, global_model: GlobalModel) -> None:
+        if not self._test_windows:
+            log.info("round %d: no test window seen yet; no evaluation sent", task.round)
+            self._finished_tasks.add(task.task_id)
+            return
         result = evaluate(global_model.instantiate(), self._test_windows)
         report = federation_pb2.EvaluationReport(
             client_id=self.client_id,

@@ -6,6 +6,8 @@ import argparse
 import logging
 import random
 import threading
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import replace
 
 import torch
 
@@ -18,16 +20,14 @@ from fedvru.common.config import add_config_arguments, config_from_args
 from fedvru.common.datasets import AnnotationShard, DatasetProvider, files_shard, synthetic_shard
 from fedvru.common.nuscenes import nuscenes_shard, vru_categories
 from fedvru.common.sdd import sdd_shard, vru_classes
-from fedvru.perception.pipeline import (
-    PerceivedShardProvider,
-    PerceptionConfig,
-    PerceptionProvider,
-    detector_spec,
-    load_calibration,
-    open_source,
-)
+from fedvru.perception.calibration import load_calibration
+from fedvru.perception.chain import PerceptionConfig
+from fedvru.perception.inputs import detector_spec, open_source
+from fedvru.perception.providers import ContinuousPerceptionProvider, PerceivedShardProvider
+from fedvru.perception.store import StoreLimits, TrajectoryStore
 
 CONFIG_SECTION = "client"
+PERCEPTION_STORE_DIR = "perception-store"
 
 log = logging.getLogger(__name__)
 
@@ -38,21 +38,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, ClientConfig)
 
 
+def perception_config(config: ClientConfig) -> PerceptionConfig:
+    """The chain the perception settings name; a setting left None takes the chain's default."""
+    defaults = PerceptionConfig()
+    kind = defaults.tracker.kind if config.perception_tracker is None else config.perception_tracker
+    return PerceptionConfig(
+        tracker=replace(defaults.tracker, kind=kind),  # TrackerConfig names an unknown kind
+        max_frames=config.perception_max_frames,
+        opencv_threads=config.perception_opencv_threads or defaults.opencv_threads,
+    )
+
+
+def perception_provider(config: ClientConfig) -> ContinuousPerceptionProvider:
+    """The vehicle's camera (or recording) perceived for the life of the client into its on-disk store."""
+    assert config.perception_source is not None
+    chain = perception_config(config)
+    detector = detector_spec(
+        config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px,
+        score_floor=chain.tracker.detection_score_floor,
+    )
+    perceived = open_source(
+        config.perception_source_kind,
+        config.perception_source,
+        detector,
+        load_calibration(config.perception_homography, config.perception_metres_per_pixel),
+        config.perception_fps,
+    )
+    limits = StoreLimits(config.perception_store_max_age_s, config.perception_store_max_bytes)
+    return ContinuousPerceptionProvider(perceived, chain, TrajectoryStore(config.state_dir / PERCEPTION_STORE_DIR, limits))
+
+
 def dataset_provider(config: ClientConfig) -> DatasetProvider:
-    keep_dir = config.state_dir / "perception" if config.perception_keep_files else None
+    """The vehicle's local data; a provider that is also a context manager (the camera) is entered for the client's life."""
     if config.dataset == "perception":
-        assert config.perception_source is not None
-        detector = detector_spec(
-            config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px
-        )
-        source, calibration = open_source(
-            config.perception_source_kind,
-            config.perception_source,
-            detector,
-            load_calibration(config.perception_homography, config.perception_metres_per_pixel),
-            config.perception_fps,
-        )
-        return PerceptionProvider(source, calibration, PerceptionConfig(max_frames=config.perception_max_frames), keep_dir)
+        return perception_provider(config)
     shard: AnnotationShard
     if config.dataset == "ethucy":
         assert config.data_path is not None
@@ -68,6 +87,7 @@ def dataset_provider(config: ClientConfig) -> DatasetProvider:
     if not config.perceive_shard:
         return shard
     top_down = load_calibration(None, config.perceive_shard_metres_per_pixel)
+    keep_dir = config.state_dir / "perception" if config.perception_keep_files else None
     return PerceivedShardProvider(shard, top_down.world_from_image, keep_dir=keep_dir)
 
 
@@ -89,8 +109,10 @@ def run(args: argparse.Namespace) -> int:
         chunk_bytes=config.chunk_bytes,
         security=security,
     )
+    looking = provider if isinstance(provider, AbstractContextManager) else nullcontext()
     try:
-        VehicleAgent(config, provider, connection, stop, rng).run()
+        with looking:
+            VehicleAgent(config, provider, connection, stop, rng).run()
     except ServerRefused as refusal:
         # a revoked vehicle, a wrong token, a registration the server will never take: retrying would not help
         log.error("the server at %s refused this vehicle: %s", config.server_address, refusal)

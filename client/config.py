@@ -19,7 +19,7 @@ TOKEN_ENVIRONMENT_VARIABLE = "FEDVRU_TOKEN"
 @dataclass(frozen=True)
 class ClientConfig:
     server_address: str = setting("127.0.0.1:50051", "host:port of the aggregation server")
-    state_dir: Path = setting(Path("fedvru-client"), "folder keeping this vehicle's persistent client id")
+    state_dir: Path = setting(Path("fedvru-client"), "folder keeping this vehicle's persistent client id (and perceived trajectories)")
     dataset: Literal["synthetic", "ethucy", "sdd", "nuscenes", "perception"] = setting(
         "synthetic",
         "training data: built-in synthetic crowds, ETH/UCY-format files, Stanford Drone annotations, "
@@ -53,15 +53,27 @@ class ClientConfig:
     perception_fps: float | None = setting(
         None, "frames per second of the source; needed for images and det, overrides a video's own; emulated: 25 if None"
     )
-    perception_max_frames: int | None = setting(None, "perceive at most this many frames (a camera needs it: the run must end)")
+    perception_max_frames: int | None = setting(
+        None, "stop perceiving after this many frames; None: until the source ends or the client stops"
+    )
     perception_detector: DetectorKind | None = setting(None, "detector kind; None: from perception_model's suffix (.onnx, .cfg)")
     perception_model: Path | None = setting(None, "YOLO11 .onnx export, or Darknet .cfg (with perception_weights)")
     perception_weights: Path | None = setting(None, "Darknet .weights beside perception_model's .cfg")
     perception_input_size_px: int | None = setting(None, "detector input side in pixels; None: the model's own")
+    perception_tracker: str | None = setting(None, "tracker kind, as fedvru perceive --tracker takes it; None: the chain's default")
+    perception_opencv_threads: int | None = setting(
+        None, "OpenCV's thread pool for the detector (the chain's stages have threads of their own); None: the chain's default"
+    )
+    perception_store_max_age_s: float = setting(
+        604800.0, "dataset=perception: perceived trajectories older than this are deleted from state_dir/perception-store"
+    )
+    perception_store_max_bytes: int = setting(
+        64 << 20, "dataset=perception: the oldest perceived trajectories are deleted beyond this size of state_dir/perception-store"
+    )
     perception_homography: Path | None = setting(None, "image→world homography (ETH/UCY H.txt layout): trajectories in metres")
     perception_metres_per_pixel: float | None = setting(None, "scale of a top-down camera, instead of perception_homography")
     perception_keep_files: bool = setting(
-        False, "also write tracks and trajectories to state_dir/perception, with perceive_shard too (never sent anywhere)"
+        False, "perceive_shard: also write each run's tracks and trajectories to state_dir/perception (never sent anywhere)"
     )
     train_seed: int = setting(0, "seed of local batch order")
     long_poll_s: float = setting(20.0, "longest wait of one task pull")
@@ -92,9 +104,17 @@ class ClientConfig:
             "a model trained in metres must not learn from pixels",
         )
         require(
-            self.perception_source_kind != "camera" or self.perception_max_frames is not None,
-            "a camera source needs perception_max_frames",
+            self.perception_max_frames is None or self.perception_max_frames > 0, "perception_max_frames must be > 0"
         )
+        require(
+            self.perception_opencv_threads is None or self.perception_opencv_threads >= 1,
+            "perception_opencv_threads must be >= 1",
+        )
+        require(
+            math.isfinite(self.perception_store_max_age_s) and self.perception_store_max_age_s > 0,
+            "perception_store_max_age_s must be positive and finite",
+        )
+        require(self.perception_store_max_bytes > 0, "perception_store_max_bytes must be > 0")
         require(
             not self.perceive_shard or self.dataset != "perception",
             "perceive_shard perceives a simulated vehicle's shard (dataset=synthetic or ethucy); "

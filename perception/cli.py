@@ -1,17 +1,18 @@
 """Detect, track and turn into trajectories what a camera saw (video, camera, images, det.txt, or emulated).
 
-``fedvru perceive`` runs the on-vehicle chain of ``fedvru.perception.pipeline`` once and writes,
+``fedvru perceive`` runs the on-vehicle chain of ``fedvru.perception.chain`` once and writes,
 into ``--out``: ``tracks.csv`` (``frame,track_id,x1,y1,x2,y2,score,label``, boxes in pixels,
 label = the track's majority vote, pedestrian or cyclist), ``trajectories.txt`` (ETH/UCY layout
 ``frame trajectory_id x y`` at 2.5 Hz, frame = 10 × the 0.4 s step), ``summary.json`` (counts,
-frame rates, units) and the annotated preview (``preview.mp4`` or ``preview/NNNNNN.png``).
+units, ``chain_fps`` and per stage ``stages.<read|detect|track|trajectories|output>.busy_s`` and
+``.ms_per_frame``) and the annotated preview (``preview.mp4`` or ``preview/NNNNNN.png``).
 The ETH/UCY layout has no header, so the units are stated in summary.json and on stdout:
 metres with ``--homography`` or ``--metres-per-pixel``, image pixels otherwise.
 
 ``--emulate ROWS.txt`` takes an ETH/UCY-format file of world positions instead: a virtual
 camera, whose image→world mapping is ``--homography`` (or ``--metres-per-pixel`` for a top-down
 view), sees each person as a noisy, sometimes missed detection among false positives
-(``fedvru.perception.emulation``), and the detections go through the same SORT and trajectory
+(``fedvru.perception.emulation``), and the detections go through the same tracker and trajectory
 building. Like a det.txt replay it has no pixels, hence no preview.
 """
 
@@ -19,27 +20,30 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import get_args
 
+from fedvru.perception.calibration import load_calibration
+from fedvru.perception.chain import DEFAULT_OPENCV_THREADS, PERCEPTION_SORT_CONFIG, VRU_LABELS, PerceptionConfig
 from fedvru.perception.detection import Backend, DetectorSpec
 from fedvru.perception.emulation import EmulatorConfig
+from fedvru.perception.inputs import detector_spec, open_source
 from fedvru.perception.kinds import SOURCE_KINDS, DetectorKind
-from fedvru.perception.pipeline import (
-    ETHUCY_VIDEO_FPS,
-    PERCEPTION_SORT_CONFIG,
-    PREVIEW_MODES,
-    VRU_LABELS,
-    PerceptionConfig,
-    detector_spec,
-    load_calibration,
-    open_source,
-    perceive_to_directory,
-)
-from fedvru.perception.sort import SortConfig
+from fedvru.perception.outputs import perceive_to_directory
+from fedvru.perception.preview import PREVIEW_MODES
+from fedvru.perception.sources import ETHUCY_VIDEO_FPS
+from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig
 
-# (flag, EmulatorConfig field, type, help) of the emulator options --emulate takes
-EMULATOR_OPTIONS: tuple[tuple[str, str, type, str], ...] = (
+Options = tuple[tuple[str, str, type, str], ...]  # (flag, config field, type, help)
+# the SORT options --tracker sort takes
+SORT_OPTIONS: Options = (
+    ("--max-age", "max_age", int, "frames a track may coast unmatched"),
+    ("--min-hits", "min_hits", int, "matches before a track is reported"),
+    ("--iou-threshold", "iou_threshold", float, "minimum IoU of a match"),
+)
+# the emulator options --emulate takes
+EMULATOR_OPTIONS: Options = (
     ("--position-noise-px", "position_noise_px", float, "std of a box's ground point on each axis, pixels"),
     ("--size-noise-frac", "size_noise_frac", float, "std of the relative error of a box's width and height"),
     ("--miss-probability", "miss_probability", float, "probability that a person goes undetected in a frame"),
@@ -70,7 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     detector.add_argument("--detector", choices=get_args(DetectorKind), help="detector kind (default: from --model's suffix)")
     detector.add_argument("--input-size", type=int, dest="input_size_px", metavar="PX", help="network input side")
     detector.add_argument(
-        "--confidence", type=float, default=DetectorSpec.confidence_threshold, help="detection threshold (default: %(default)s)"
+        "--confidence",
+        type=float,
+        default=DetectorSpec.confidence_threshold,
+        help="detection threshold (default: %(default)s; lowered to the tracker's own floor if it uses weaker detections)",
     )
     detector.add_argument("--backend", choices=get_args(Backend), default="opencv", help="runtime of an ONNX model")
 
@@ -89,36 +96,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--classes", nargs="+", choices=VRU_LABELS, default=list(VRU_LABELS), help="track labels to keep")
     run.add_argument("--preview", choices=PREVIEW_MODES, default="video", help="annotated preview (default: %(default)s)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--opencv-threads",
+        type=int,
+        default=DEFAULT_OPENCV_THREADS,
+        help="OpenCV's thread pool (the detector's forward pass); the chain's stages run in threads of their own "
+        "(default: %(default)s)",
+    )
 
-    sort = parser.add_argument_group("SORT (defaults for trajectories: tracks coast up to 30 frames)")
-    defaults = PERCEPTION_SORT_CONFIG
-    sort.add_argument("--max-age", type=int, default=defaults.max_age, help="frames a track may coast unmatched")
-    sort.add_argument("--min-hits", type=int, default=defaults.min_hits, help="matches before a track is reported")
-    sort.add_argument("--iou-threshold", type=float, default=defaults.iou_threshold, help="minimum IoU of a match")
+    tracker = parser.add_argument_group("tracker")
+    tracker.add_argument(
+        "--tracker", choices=TRACKER_KINDS, default=TrackerConfig().kind, help="tracker kind (default: %(default)s)"
+    )
+    add_options(parser.add_argument_group("SORT (--tracker sort only; defaults for trajectories: tracks coast up to 30 frames)"),
+                "sort", SORT_OPTIONS, PERCEPTION_SORT_CONFIG)
+    add_options(parser.add_argument_group("emulator (--emulate only)"), "emulator", EMULATOR_OPTIONS, EmulatorConfig())
 
-    emulator = parser.add_argument_group("emulator (--emulate only)")
-    emulator_defaults = EmulatorConfig()
-    for flag, name, value_type, help_text in EMULATOR_OPTIONS:
-        default = getattr(emulator_defaults, name)
-        emulator.add_argument(
-            flag, type=value_type, dest=f"emulator_{name}", metavar=name.upper(), help=f"{help_text} (default: {default})"
+
+def add_options(group: argparse._ArgumentGroup, prefix: str, options: Options, defaults: object) -> None:
+    """Flags for fields of a config, left None unless given, so that one given where it does not apply shows."""
+    for flag, name, value_type, help_text in options:
+        default = getattr(defaults, name)
+        group.add_argument(
+            flag, type=value_type, dest=f"{prefix}_{name}", metavar=name.upper(), help=f"{help_text} (default: {default})"
         )
+
+
+def given_options(args: argparse.Namespace, prefix: str, options: Options, applies: bool, refusal: str) -> dict[str, object]:
+    """The fields the flags of ``add_options`` set; an error, ending in ``refusal``, when they do not apply."""
+    given = {name: getattr(args, f"{prefix}_{name}") for _, name, _, _ in options}
+    given = {name: value for name, value in given.items() if value is not None}
+    if given and not applies:
+        raise ValueError(", ".join(flag for flag, name, _, _ in options if name in given) + refusal)
+    return given
+
+
+def tracker_config(args: argparse.Namespace) -> TrackerConfig:
+    """The tracker the flags set; SORT's flags are an error with another tracker, which would ignore them."""
+    refusal = f" set SORT: they apply to --tracker sort only, not {args.tracker}"
+    given = given_options(args, "sort", SORT_OPTIONS, args.tracker == "sort", refusal)
+    return TrackerConfig(args.tracker, replace(PERCEPTION_SORT_CONFIG, **given))
 
 
 def emulator_config(args: argparse.Namespace, kind: str) -> EmulatorConfig:
     """The emulator the flags set; they are an error with another source, where they would be ignored."""
-    given = {name: getattr(args, f"emulator_{name}") for _, name, _, _ in EMULATOR_OPTIONS}
-    given = {name: value for name, value in given.items() if value is not None}
-    if given and kind != "emulated":
-        flags = ", ".join(flag for flag, name, _, _ in EMULATOR_OPTIONS if name in given)
-        raise ValueError(f"{flags} set the detection emulator: they apply to --emulate only")
-    return EmulatorConfig(**given)
+    refusal = " set the detection emulator: they apply to --emulate only"
+    return EmulatorConfig(**given_options(args, "emulator", EMULATOR_OPTIONS, kind == "emulated", refusal))
 
 
 def run(args: argparse.Namespace) -> int:
     kind = next(kind for kind in SOURCE_KINDS if getattr(args, kind) is not None)  # the flags are named by kind
-    spec = detector_spec(args.model, args.weights, args.detector, args.input_size_px, args.confidence, args.backend)
-    source, calibration = open_source(
+    config = PerceptionConfig(
+        tracker=tracker_config(args),
+        classes=tuple(args.classes),
+        max_frames=args.max_frames,
+        opencv_threads=args.opencv_threads,
+    )
+    spec = detector_spec(
+        args.model, args.weights, args.detector, args.input_size_px, args.confidence, args.backend,
+        score_floor=config.tracker.detection_score_floor,
+    )
+    perceived = open_source(
         kind,
         getattr(args, kind),
         spec,
@@ -126,22 +164,16 @@ def run(args: argparse.Namespace) -> int:
         args.fps,
         emulator_config(args, kind),
     )
-    config = PerceptionConfig(
-        sort=SortConfig(max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold),
-        classes=tuple(args.classes),
-        max_frames=args.max_frames,
-    )
-    result, paths = perceive_to_directory(
-        source, calibration, args.out, config, args.preview, progress=not args.no_progress
-    )
+    result, paths = perceive_to_directory(perceived, args.out, config, args.preview, progress=not args.no_progress)
     summary = result.summary()
     sys.stdout.write(
         f"{summary['frames']} frames in {summary['elapsed_s']} s ({summary['chain_fps']} frames/s through the chain): "
         f"{summary['tracks']} tracks ({summary['cyclist_tracks']} cyclists), {summary['trajectories']} trajectories, "
         f"{summary['windows']} windows; positions in {summary['units']}"
-        + ("" if calibration.units == "m" else " (no --homography or --metres-per-pixel)")
+        + ("" if perceived.calibration.units == "m" else " (no --homography or --metres-per-pixel)")
         + "\n"
     )
+    sys.stdout.write(f"busy ms per frame by stage (they overlap): {result.run.describe_stages()}\n")
     for path in paths.values():
         sys.stdout.write(f"wrote {path}\n")
     return 0

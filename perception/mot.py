@@ -2,9 +2,14 @@
 
 MOTChallenge text files (one box a line: ``frame,id,bb_left,bb_top,bb_width,bb_height,conf,
 x,y,z``, 1-based frames) are the common currency of tracking benchmarks, so reading and
-writing them lets SORT be checked against the reference outputs and ground truth of MOT15;
-``clear_mot`` scores a tracker with the CLEAR MOT metrics (Bernardin & Stiefelhagen 2008)
-the way py-motmetrics does, without that dependency.
+writing them lets the trackers (``--tracker``: the default ``ocbyte``, or the reference
+``sort``) be checked against the reference outputs and ground truth of MOT15. ``clear_mot``
+scores a tracker with py-motmetrics, the scorer the MOT15 reference figures come from: CLEAR MOT
+(Bernardin & Stiefelhagen 2008) and the identity measures IDF1 (Ristani et al. 2016).
+
+py-motmetrics 1.4.0 calls ``np.asfarray``, gone in NumPy 2, only in its own ``iou_matrix``;
+the distances here come from ``fedvru.perception.sort.iou_matrix`` instead, so it runs on
+NumPy 2 without a shim or a pin.
 """
 
 from __future__ import annotations
@@ -17,10 +22,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fedvru.common.files import atomic_write
-from fedvru.perception.sort import SortConfig, SortTracker, iou_matrix
+from fedvru.perception.ocbyte import OcByteConfig
+from fedvru.perception.sort import SortConfig, iou_matrix
+from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig, configure_tracker, make_tracker
 
 logger = logging.getLogger(__name__)
 
@@ -40,15 +46,18 @@ class TrackRow(NamedTuple):
 
 @dataclass(frozen=True)
 class MotMetrics:
-    """CLEAR MOT scores; ``motp`` is the mean IoU of matched pairs (MOTChallenge's convention,
-    py-motmetrics reports 1 − this)."""
+    """CLEAR MOT and identity scores, as fractions; ``motp`` is the mean IoU of matched pairs
+    (MOTChallenge's convention, py-motmetrics reports 1 − this)."""
 
     mota: float
     motp: float
+    idf1: float  # F1 of the best one-to-one assignment of whole tracks to whole objects
     idsw: int
     fp: int
     fn: int
     num_gt: int
+    precision: float  # matched hypotheses / hypotheses
+    recall: float  # matched objects / objects
 
 
 def _read_mot_rows(path: Path) -> np.ndarray:
@@ -103,17 +112,20 @@ def read_mot_tracks(path: Path) -> dict[int, np.ndarray]:
     return _group_by_frame(rows[:, 0], np.column_stack((_corner_boxes(rows), rows[:, 1])))
 
 
-def track_sequence(detections_by_frame: Mapping[int, np.ndarray], config: SortConfig = SortConfig()) -> list[TrackRow]:
-    """SORT over frames 1..last, feeding empty arrays to frames without detections.
+def track_sequence(
+    detections_by_frame: Mapping[int, np.ndarray], config: TrackerConfig | SortConfig = TrackerConfig()
+) -> list[TrackRow]:
+    """A fresh tracker over frames 1..last, feeding empty arrays to frames without detections.
 
-    Starting at frame 1 (not the first frame with detections) matters: SORT reports new tracks
-    at once during its first ``min_hits`` frames.
+    A ``SortConfig`` means SORT with it. Starting at frame 1 (not the first frame with
+    detections) matters: both trackers confirm new tracks at once during their first
+    ``min_hits`` frames.
     """
     if not detections_by_frame:
         return []
     if min(detections_by_frame) < 1:
         raise ValueError(f"frames are 1-based, got frame {min(detections_by_frame)}")
-    tracker = SortTracker(config)
+    tracker = make_tracker(TrackerConfig(kind="sort", sort=config) if isinstance(config, SortConfig) else config)
     empty = np.empty((0, 5))
     rows = []
     for frame in range(1, max(detections_by_frame) + 1):
@@ -148,70 +160,60 @@ def tracks_by_frame(rows: Iterable[TrackRow]) -> dict[int, np.ndarray]:
 def clear_mot(
     gt_by_frame: Mapping[int, np.ndarray], tracks_by_frame: Mapping[int, np.ndarray], iou_threshold: float = 0.5
 ) -> MotMetrics:
-    """CLEAR MOT over frame → (N, 5) [x1, y1, x2, y2, id] ground truth and hypotheses.
+    """MOTA, MOTP, IDF1 and their counts over frame → (N, 5) [x1, y1, x2, y2, id] ground truth and hypotheses.
 
-    Per frame, as py-motmetrics does: each object keeps its last matched hypothesis if both are
-    present with IoU ≥ threshold; the rest are matched by Hungarian assignment (as many pairs as
-    possible, then the smallest total 1 − IoU); a new pair whose object was last matched to
-    another hypothesis is an identity switch. Unmatched objects are misses, unmatched
-    hypotheses false positives.
+    py-motmetrics' accumulator does the matching (an object keeps its hypothesis while their IoU
+    stays ≥ ``iou_threshold``, the rest by Hungarian assignment; a changed pairing is an identity
+    switch); only pairs with IoU ≥ ``iou_threshold`` may match.
     """
+    import motmetrics  # with pandas, seconds of import that only scoring needs
+
     empty = np.empty((0, 5))
-    last_match: dict[int, int] = {}
-    fp = fn = idsw = num_gt = 0
-    matched_ious: list[float] = []
+    accumulator = motmetrics.MOTAccumulator(auto_id=False)
     for frame in sorted(set(gt_by_frame) | set(tracks_by_frame)):
         gt = np.asarray(gt_by_frame.get(frame, empty), dtype=float).reshape(-1, 5)
         hyp = np.asarray(tracks_by_frame.get(frame, empty), dtype=float).reshape(-1, 5)
-        gt_ids = gt[:, 4].astype(np.int64).tolist()
-        hyp_ids = hyp[:, 4].astype(np.int64).tolist()
-        iou = iou_matrix(gt[:, :4], hyp[:, :4])
-        valid = iou >= iou_threshold
-        free_gt = np.ones(len(gt_ids), dtype=bool)
-        free_hyp = np.ones(len(hyp_ids), dtype=bool)
-        pairs = []
-        for i, gt_id in enumerate(gt_ids):
-            if gt_id in last_match and last_match[gt_id] in hyp_ids:
-                j = hyp_ids.index(last_match[gt_id])
-                if free_hyp[j] and valid[i, j]:
-                    free_gt[i] = free_hyp[j] = False
-                    pairs.append((i, j))
-        open_pairs = valid & free_gt[:, None] & free_hyp[None, :]
-        if open_pairs.any():
-            # an invalid pair costs more than any set of valid ones (each valid one costs ≤ 1)
-            cost = np.where(open_pairs, 1.0 - iou, min(iou.shape) + 1.0)
-            for i, j in zip(*linear_sum_assignment(cost)):
-                if open_pairs[i, j]:
-                    idsw += int(gt_ids[i] in last_match and last_match[gt_ids[i]] != hyp_ids[j])
-                    free_gt[i] = free_hyp[j] = False
-                    pairs.append((i, j))
-        for i, j in pairs:
-            last_match[gt_ids[i]] = hyp_ids[j]
-            matched_ious.append(float(iou[i, j]))
-        fn += int(free_gt.sum())
-        fp += int(free_hyp.sum())
-        num_gt += len(gt_ids)
-    mota = 1.0 - (fn + fp + idsw) / num_gt if num_gt else float("nan")
-    motp = float(np.mean(matched_ious)) if matched_ious else float("nan")
-    return MotMetrics(mota=mota, motp=motp, idsw=idsw, fp=fp, fn=fn, num_gt=num_gt)
+        distances = 1.0 - iou_matrix(gt[:, :4], hyp[:, :4])
+        distances[distances > 1.0 - iou_threshold] = np.nan  # NaN: may not match
+        accumulator.update(gt[:, 4].astype(np.int64), hyp[:, 4].astype(np.int64), distances, frameid=frame)
+    names = ["mota", "motp", "idf1", "num_switches", "num_false_positives", "num_misses", "num_objects",
+             "precision", "recall"]
+    scores = motmetrics.metrics.create().compute(accumulator, metrics=names).iloc[0]
+    return MotMetrics(
+        mota=float(scores["mota"]),
+        motp=1.0 - float(scores["motp"]),
+        idf1=float(scores["idf1"]),
+        idsw=int(scores["num_switches"]),
+        fp=int(scores["num_false_positives"]),
+        fn=int(scores["num_misses"]),
+        num_gt=int(scores["num_objects"]),
+        precision=float(scores["precision"]),
+        recall=float(scores["recall"]),
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = SortConfig()
     parser.add_argument("--det", type=Path, required=True, help="MOTChallenge detections (det.txt)")
     parser.add_argument("--out", type=Path, required=True, help="where to write the tracks (MOTChallenge format)")
-    parser.add_argument("--max-age", type=int, default=defaults.max_age, help="frames a track may coast unmatched")
-    parser.add_argument("--min-hits", type=int, default=defaults.min_hits, help="matches before a track is reported")
-    parser.add_argument("--iou-threshold", type=float, default=defaults.iou_threshold, help="minimum IoU of a match")
+    parser.add_argument("--tracker", choices=TRACKER_KINDS, default=TrackerConfig().kind,
+                        help="ocbyte keeps identities through occlusions; sort is the reference SORT (default: %(default)s)")
+    sort, ocbyte = SortConfig(), OcByteConfig()
+    parser.add_argument("--max-age", type=int, default=None, help="frames a track may coast unmatched "
+                        f"(default: sort {sort.max_age}, ocbyte {ocbyte.max_age})")
+    parser.add_argument("--min-hits", type=int, default=None, help="matches before a track is reported "
+                        f"(default: sort {sort.min_hits}, ocbyte {ocbyte.min_hits})")
+    parser.add_argument("--iou-threshold", type=float, default=None, help="minimum IoU of a match "
+                        f"(default: sort {sort.iou_threshold}, ocbyte's first stage {ocbyte.match_iou})")
 
 
 def run(args: argparse.Namespace) -> int:
-    config = SortConfig(max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold)
+    config = configure_tracker(args.tracker, max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold)
     detections = read_mot_detections(args.det)
     rows = track_sequence(detections, config)
     write_mot_tracks(args.out, rows)
     logger.info(
-        "tracked %d frames: %d boxes of %d tracks written to %s",
+        "%s tracked %d frames: %d boxes of %d tracks written to %s",
+        args.tracker,
         max(detections, default=0),
         len(rows),
         len({row.track_id for row in rows}),

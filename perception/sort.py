@@ -154,6 +154,12 @@ class BoxKalmanBank:
         self.P[:, :, :3] += self.P[:, :, 4:]  # (F P) Fᵀ
         self.P += self.PROCESS_NOISE
 
+    def predict_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """``predict``, then the (N, 4) predicted boxes and which are finite (a diverged filter's are NaN: drop it)."""
+        self.predict()
+        boxes = states_to_boxes(self.x)
+        return boxes, np.isfinite(boxes).all(axis=1)
+
     def update(self, rows: np.ndarray, boxes: np.ndarray) -> None:
         """Kalman update of filters ``rows`` with measurements of the (len(rows), 4) ``boxes``."""
         if len(rows) == 0:
@@ -248,12 +254,10 @@ class SortTracker:
         """One frame of SORT, reporting which detection each reported track took."""
         boxes = validate_detections(detections)
         self.frame_count += 1
-        self.filters.predict()
+        predicted, finite = self.filters.predict_boxes()
         self.hit_streaks[self.frames_since_update > 0] = 0
         self.frames_since_update += 1
-        predicted = states_to_boxes(self.filters.x)
-        finite = np.isfinite(predicted).all(axis=1)
-        if not finite.all():  # a diverged filter is dropped
+        if not finite.all():
             self._keep(finite)
             predicted = predicted[finite]
 

@@ -18,7 +18,7 @@ from fedvru.common.config import ConfigError, config_from_args, load_config
 from fedvru.common.datasets import files_shard, synthetic_shard
 from fedvru.common.ethucy import read_ethucy_file, windows_from_rows, write_ethucy_file
 from fedvru.common.windows import SEQ_LEN, SceneWindow
-from fedvru.perception.pipeline import PerceivedShardProvider, PerceptionProvider
+from fedvru.perception.providers import ContinuousPerceptionProvider, PerceivedShardProvider
 from fedvru.server.devcerts import generate_dev_pki, vehicle_ids
 from fedvru.server.simulation import client_command, plan_from_args
 
@@ -90,7 +90,8 @@ def test_perceive_emulate_lands_on_the_walkers_without_bridging_them(
 
 
 def test_exact_emulation_reproduces_the_walkers(tmp_path: Path) -> None:
-    truth, perceived, _ = perceive_walkers(tmp_path, *EXACT_FLAGS)
+    # SORT reports tracks from the first frame on (min_hits is waived while the run is younger than it)
+    truth, perceived, _ = perceive_walkers(tmp_path, *EXACT_FLAGS, "--tracker", "sort")
     errors_m, agents_by_id = nearest_truth(truth, perceived)
     assert len(perceived) == len(truth) and len(agents_by_id) == 4  # one unbroken trajectory per walker
     assert errors_m.max() < 0.002  # measured 0.0006 m: SORT's Kalman posterior on exact boxes
@@ -156,11 +157,14 @@ def test_a_perceived_ethucy_shard_keeps_its_time_split(tmp_path: Path) -> None:
 def test_a_vehicle_perceives_an_emulated_recording(tmp_path: Path) -> None:
     rows = corridor_rows(repeats=3)
     write_ethucy_file(tmp_path / "corridor.txt", rows)
-    settings = {"dataset": "perception", "perception_source_kind": "emulated", **OFFLINE}
-    settings |= {"perception_source": str(tmp_path / "corridor.txt"), "perception_metres_per_pixel": "0.02"}
+    settings = {"dataset": "perception", "perception_source_kind": "emulated", "state_dir": str(tmp_path / "vehicle")}
+    settings |= {"perception_source": str(tmp_path / "corridor.txt"), "perception_metres_per_pixel": "0.02", **OFFLINE}
     provider = dataset_provider(load_config(ClientConfig, environ={}, flag_values=settings))
-    assert isinstance(provider, PerceptionProvider) and provider.domain == "corridor"
-    assert provider.source.fps == 25.0
+    assert isinstance(provider, ContinuousPerceptionProvider) and provider.domain == "corridor"
+    assert provider.perceived.source.fps == 25.0
+    with provider:
+        assert provider.wait(timeout_s=120)  # a recording simply ends
+    assert provider.error is None
     assert len(provider.train_windows()) > len(provider.test_windows()) > 0
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import datasets_root, models_root
 
-from fedvru.client.cli import dataset_provider
+from fedvru.client.cli import dataset_provider, perception_config
 from fedvru.client.config import ClientConfig
 from fedvru.common.cli import main
 from fedvru.common.config import ConfigError, load_config
@@ -23,20 +23,16 @@ from fedvru.common.synthetic import simulate_crowd
 from fedvru.common.windows import SEQ_LEN
 from fedvru.perception.detection import COCO_BICYCLE, COCO_PERSON, CYCLIST, PEDESTRIAN, Detections
 from fedvru.perception.emulation import EmulatorConfig, emulate_from_boxes
-from fedvru.perception.pipeline import (
-    PIXELS,
-    TRACKS_CSV_HEADER,
-    EmulatedSource,
-    PerceptionConfig,
-    PerceptionProvider,
-    SourceFrame,
-    detector_spec,
-    emulated_world_source,
-    load_calibration,
-    run_perception,
-)
+from fedvru.perception.calibration import PIXELS, load_calibration
+from fedvru.perception.chain import PerceptionConfig, run_perception
+from fedvru.perception.inputs import detector_spec
+from fedvru.perception.outputs import TRACKS_CSV_HEADER
+from fedvru.perception.providers import ContinuousPerceptionProvider
+from fedvru.perception.sources import EmulatedSource, SourceFrame, emulated_world_source
+from fedvru.perception.tracking import TRACKER_KINDS
 from fedvru.perception.trajectories import fit_homography, image_to_world, read_homography
 
+OTHER_TRACKER = next(kind for kind in TRACKER_KINDS if kind != "sort")
 PETS09_VIDEO = datasets_root() / "pets09_vtest" / "vtest.avi"
 YOLO_FASTEST = models_root() / "yolo-fastest-1.1"
 PETS09_FRAMES = 120  # 12 s at 10 frames/s: long enough for windows (8 s), short enough for a ~10 s test
@@ -48,7 +44,8 @@ def darknet_flags() -> list[str]:
     cfg, weights = YOLO_FASTEST / "yolo-fastest-1.1-xl.cfg", YOLO_FASTEST / "yolo-fastest-1.1-xl.weights"
     if not (cfg.is_file() and weights.is_file() and PETS09_VIDEO.is_file()):
         pytest.skip(f"PETS09 video ({PETS09_VIDEO}) or YOLO-Fastest XL ({cfg}) absent: set FEDVRU_DATASETS/MODELS")
-    return ["--model", str(cfg), "--weights", str(weights)]
+    # the counts below were measured with SORT
+    return ["--model", str(cfg), "--weights", str(weights), "--tracker", "sort"]
 
 
 def read_tracks_csv(path: Path) -> list[dict[str, str]]:
@@ -79,6 +76,10 @@ def test_perceive_on_the_pets09_video_writes_tracks_trajectories_and_preview(pet
     assert len(windows_from_rows(rows, "vtest")) > 0
     summary = json.loads((pets09_run / "summary.json").read_text())
     assert summary["units"] == "pixels" and summary["frames"] == PETS09_FRAMES and summary["windows"] > 0
+    stages = summary["stages"]
+    assert set(stages) == {"read", "detect", "track", "trajectories", "output"} and summary["chain_fps"] > 0
+    assert max(stages, key=lambda name: stages[name]["ms_per_frame"]) == "detect"  # the cost the other stages overlap
+    assert stages["detect"]["busy_s"] == pytest.approx(stages["detect"]["ms_per_frame"] * PETS09_FRAMES / 1000, rel=0.01)
     # Measured with YOLO-Fastest-1.1-XL and opencv-python-headless 4.14 on these 120 frames: 16 tracks,
     # 4 of them lasting 58-98 frames (the walkers crossing the square), 11 trajectories, 6 windows,
     # a median of 4 reported boxes per frame. The ranges allow another OpenCV build's rounding.
@@ -194,23 +195,31 @@ def test_client_dataset_provider_trains_on_what_the_camera_saw(tmp_path: Path) -
     }
     config = load_config(ClientConfig, environ={}, flag_values=settings)
     provider = dataset_provider(config)
-    assert isinstance(provider, PerceptionProvider) and provider.domain == "plaza"
+    assert isinstance(provider, ContinuousPerceptionProvider) and provider.domain == "plaza"
+    assert provider.train_windows() == []  # nothing seen before the camera starts
+    with provider:
+        assert provider.wait(timeout_s=120)
     train, test = provider.train_windows(), provider.test_windows()
     assert len(train) > len(test) > 0
     assert max(w.start_frame for w in train) < min(w.start_frame for w in test)  # split by time, train first
     assert all(w.positions_m.shape[1] == SEQ_LEN and w.agent_labels is not None for w in train + test)
-    kept = tmp_path / "vehicle" / "perception"
-    assert len(read_ethucy_file(kept / "trajectories.txt")) > 0 and (kept / "tracks.csv").is_file()
-    assert provider.train_windows() is train  # the chain ran once
+    assert list((tmp_path / "vehicle" / "perception-store").glob("*.json"))  # kept on the vehicle's disk
+    assert provider.train_windows() is train  # cut again only when the store changes
 
 
-def test_client_refuses_uncalibrated_or_unending_perception() -> None:
+def test_client_refuses_uncalibrated_perception_and_lets_a_camera_run() -> None:
     base = {"dataset": "perception", "perception_source": "0", "insecure": True}
     with pytest.raises(ConfigError, match="perception_homography or perception_metres_per_pixel"):
         load_config(ClientConfig, environ={}, flag_values=base)
     camera = {**base, "perception_source_kind": "camera", "perception_metres_per_pixel": "0.05"}
-    with pytest.raises(ConfigError, match="perception_max_frames"):
-        load_config(ClientConfig, environ={}, flag_values=camera)
+    assert load_config(ClientConfig, environ={}, flag_values=camera).perception_max_frames is None  # runs as long as the client
+    chosen = load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "sort"})
+    assert perception_config(chosen).tracker.kind == "sort"
+    with pytest.raises(ValueError, match="unknown tracker 'nope'"):
+        perception_config(load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "nope"}))
+    for name, value in (("perception_store_max_bytes", "0"), ("perception_store_max_age_s", "-1")):
+        with pytest.raises(ConfigError, match=name):
+            load_config(ClientConfig, environ={}, flag_values={**camera, name: value})
 
 
 def rider_and_walker_boxes(num_frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -254,7 +263,7 @@ class InterruptedCamera:
 
 def test_interrupting_a_camera_keeps_what_it_saw() -> None:
     result = run_perception(InterruptedCamera(frames_before=30), PIXELS, progress=False)
-    assert result.interrupted and result.num_frames == 30 and len(result.labels_by_track) == 1
+    assert result.run.interrupted and result.num_frames == 30 and len(result.labels_by_track) == 1
     assert len(result.trajectory_rows) > 0
 
 
@@ -274,6 +283,8 @@ def test_missing_files_and_missing_settings_are_clear_errors(tmp_path: Path, cap
         (["--det", str(tmp_path / "det.txt"), "--fps", "10"], "detection file not found"),
         (["--images", str(tmp_path), "--detector", "hog"], "no images"),
         (["--images", str(images), "--detector", "hog"], "has no frame rate of its own"),
+        (["--det", str(tmp_path / "det.txt"), "--fps", "10", "--tracker", OTHER_TRACKER, "--max-age", "3"],
+         "--max-age set SORT: they apply to --tracker sort only"),
     ]
     for flags, message in cases:
         caplog.clear()
@@ -288,6 +299,10 @@ def test_detector_and_calibration_are_named_the_way_the_cli_takes_them(tmp_path:
     darknet = detector_spec(tmp_path / "x.cfg", tmp_path / "x.weights", input_size_px=416)
     assert darknet is not None and darknet.kind == "darknet" and darknet.input_size_px == 416
     assert (darknet.config_path, darknet.model_path) == (tmp_path / "x.cfg", tmp_path / "x.weights")
+    assert darknet.confidence_threshold == 0.4
+    # a tracker that continues tracks on weak detections must get them; a higher floor changes nothing
+    assert detector_spec(tmp_path / "x.onnx", score_floor=0.1).confidence_threshold == 0.1
+    assert detector_spec(tmp_path / "x.onnx", score_floor=0.6).confidence_threshold == 0.4
     with pytest.raises(ValueError, match="needs its .weights"):
         detector_spec(tmp_path / "model.cfg")
     with pytest.raises(ValueError, match="cannot tell the detector"):

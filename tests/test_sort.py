@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import datasets_root
+from conftest import REPO_ROOT, datasets_root
 
 from fedvru.common.cli import main
 from fedvru.perception.mot import (
@@ -19,8 +20,6 @@ from fedvru.perception.mot import (
     tracks_by_frame,
     write_mot_tracks,
 )
-from filterpy.kalman import KalmanFilter
-
 from fedvru.perception.sort import (
     BoxKalmanBank,
     SortConfig,
@@ -29,6 +28,11 @@ from fedvru.perception.sort import (
     iou_matrix,
     states_to_boxes,
 )
+from fedvru.perception.tracking import TrackerConfig
+
+sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+from reference_sort import Sort, reference_filter  # noqa: E402  (the filterpy reference, benchmarks/)
+from filterpy.kalman import KalmanFilter  # noqa: E402
 
 MOT15_SEQUENCES = [
     "ADL-Rundle-6",
@@ -45,6 +49,7 @@ MOT15_SEQUENCES = [
 ]
 # MOTA (%) of the reference SORT output against gt.txt at IoU >= 0.5 (datasets/README.md).
 REFERENCE_MOTA = {"TUD-Campus": 62.7, "TUD-Stadtmitte": 71.7}
+SORT = TrackerConfig(kind="sort")
 EMPTY = np.empty((0, 5))
 
 
@@ -65,36 +70,33 @@ def run_frames(tracker: SortTracker, frames: list[list[list[float]]]) -> list[np
 
 @pytest.mark.parametrize("sequence", MOT15_SEQUENCES)
 def test_reproduces_reference_output(sequence: str) -> None:
+    """``--tracker sort`` (through make_tracker) writes the reference's file to the byte."""
     directory = mot15_dir(sequence)
-    rows = track_sequence(read_mot_detections(directory / "det.txt"))
+    rows = track_sequence(read_mot_detections(directory / "det.txt"), SORT)
+    assert format_mot_tracks(rows) == (directory / "sort_reference.txt").read_text()
+
+
+def test_filterpy_reference_reproduces_its_output() -> None:
+    """The per-track filterpy SORT that benchmarks/tracking_speed.py times is the reference."""
+    directory = mot15_dir("TUD-Campus")
+    detections = read_mot_detections(directory / "det.txt")
+    tracker = Sort()
+    rows = [TrackRow(frame, int(track_id), x1, y1, x2 - x1, y2 - y1)
+            for frame in range(1, max(detections) + 1)
+            for x1, y1, x2, y2, track_id in tracker.update(detections.get(frame, EMPTY)).tolist()]
     assert format_mot_tracks(rows) == (directory / "sort_reference.txt").read_text()
 
 
 @pytest.mark.parametrize("sequence", sorted(REFERENCE_MOTA))
 def test_mota_on_ground_truth(sequence: str) -> None:
+    """The published MOTA of the reference output, through py-motmetrics at IoU >= 0.5."""
     directory = mot15_dir(sequence)
     gt = read_mot_tracks(directory / "gt.txt")
-    ours = clear_mot(gt, tracks_by_frame(track_sequence(read_mot_detections(directory / "det.txt"))))
+    ours = clear_mot(gt, tracks_by_frame(track_sequence(read_mot_detections(directory / "det.txt"), SORT)))
     reference = clear_mot(gt, read_mot_tracks(directory / "sort_reference.txt"))
     assert round(100 * ours.mota, 1) == REFERENCE_MOTA[sequence]
     assert (ours.idsw, ours.fp, ours.fn, ours.num_gt) == (reference.idsw, reference.fp, reference.fn, reference.num_gt)
     assert 0.5 <= ours.motp <= 1.0
-
-
-def reference_filter(box: np.ndarray) -> KalmanFilter:
-    """The reference implementation's per-track filterpy filter, built as it builds it."""
-    kf = KalmanFilter(dim_x=7, dim_z=4)
-    kf.F = np.array([[1, 0, 0, 0, 1, 0, 0], [0, 1, 0, 0, 0, 1, 0], [0, 0, 1, 0, 0, 0, 1], [0, 0, 0, 1, 0, 0, 0],
-                     [0, 0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 0, 1]], dtype=float)
-    kf.H = np.array([[1, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0]],
-                    dtype=float)
-    kf.R[2:, 2:] *= 10.0
-    kf.P[4:, 4:] *= 1000.0
-    kf.P *= 10.0
-    kf.Q[-1, -1] *= 0.01
-    kf.Q[4:, 4:] *= 0.01
-    kf.x[:4] = boxes_to_measurements(box[None, :4]).reshape(4, 1)
-    return kf
 
 
 def test_noise_matrices_are_the_papers() -> None:
@@ -261,24 +263,6 @@ def test_bad_config_raises(settings: dict[str, float]) -> None:
         SortConfig(**settings)
 
 
-def test_clear_mot_counts_switches_misses_and_false_positives() -> None:
-    def frame(*rows: tuple[float, int]) -> np.ndarray:
-        return np.array([[x, 0.0, x + 10.0, 10.0, float(track_id)] for x, track_id in rows]).reshape(-1, 5)
-
-    gt = {1: frame((0, 1)), 2: frame((0, 1)), 3: frame((0, 1)), 4: frame((0, 1)), 5: frame((0, 1))}
-    hyp = {
-        1: frame((0, 7)),
-        2: frame((1, 7), (0, 8)),  # the old pair is kept although 8 fits better
-        3: frame((0, 8)),  # switch to 8
-        4: frame((50, 8)),  # miss and false positive
-        6: frame((0, 9)),  # false positive in a frame without ground truth
-    }
-    metrics = clear_mot(gt, hyp)
-    assert (metrics.idsw, metrics.fp, metrics.fn, metrics.num_gt) == (1, 3, 2, 5)
-    assert metrics.mota == pytest.approx(1.0 - 6 / 5)
-    assert metrics.motp == pytest.approx((1.0 + 9 / 11 + 1.0) / 3)
-
-
 def test_mot_files_round_trip(tmp_path: Path) -> None:
     rows = [TrackRow(1, 2, -3.004, 4.5, 10.0, 20.126), TrackRow(3, 1, 0.0, 0.0, 1.0, 1.0)]
     path = tmp_path / "tracks.txt"
@@ -309,18 +293,19 @@ def test_malformed_mot_lines_name_file_and_line(tmp_path: Path, line: str, messa
 
 def test_track_sequence_feeds_frames_from_one() -> None:
     # Detections from frame 5 on: frames 1-4 still count, so the early-reporting window is over.
-    rows = track_sequence({frame: np.array([box(0, 0, 10, 20)]) for frame in range(5, 10)})
+    rows = track_sequence({frame: np.array([box(0, 0, 10, 20)]) for frame in range(5, 10)}, SORT)
     assert [row.frame for row in rows] == [8, 9]
     assert track_sequence({}) == []
     with pytest.raises(ValueError, match="1-based"):
         track_sequence({0: np.array([box(0, 0, 10, 20)])})
 
 
-def test_track_command_writes_tracks(tmp_path: Path) -> None:
+@pytest.mark.parametrize("tracker", [[], ["--tracker", "sort"], ["--tracker", "ocbyte"]])
+def test_track_command_writes_tracks(tmp_path: Path, tracker: list[str]) -> None:
     det = tmp_path / "det.txt"
     det.write_text("".join(f"{f},-1,{10 + 2 * f},20,30,60,0.9,-1,-1,-1\n" for f in range(1, 7)))
     out = tmp_path / "tracks.txt"
-    assert main(["track", "--det", str(det), "--out", str(out), "--max-age", "5", "--min-hits", "1"]) == 0
+    assert main(["track", "--det", str(det), "--out", str(out), "--max-age", "5", "--min-hits", "1", *tracker]) == 0
     lines = out.read_text().splitlines()
     assert [line.split(",")[:2] for line in lines] == [[str(f), "1"] for f in range(1, 7)]
     assert lines[0] == "1,1,12.00,20.00,30.00,60.00,1,-1,-1,-1"
@@ -331,4 +316,9 @@ def test_track_command_rejects_bad_input(tmp_path: Path) -> None:
     det.write_text("1,-1,10,10\n")
     assert main(["track", "--det", str(det), "--out", str(tmp_path / "out.txt")]) == 2
     assert main(["track", "--det", str(det), "--out", str(tmp_path / "out.txt"), "--iou-threshold", "2"]) == 2
+    good = tmp_path / "good.txt"
+    good.write_text("1,-1,10,10,5,5,0.9,-1,-1,-1\n")
+    for tracker in ("sort", "ocbyte"):
+        assert main(["track", "--det", str(good), "--out", str(tmp_path / "out.txt"), "--tracker", tracker,
+                     "--max-age", "-1"]) == 2
     assert not (tmp_path / "out.txt").exists()
