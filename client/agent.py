@@ -90,8 +90,9 @@ class VehicleAgent:
         self._connection = connection
         self._stop = stop
         self._rng = rng if rng is not None else random.Random()
-        self._train_windows: list[SceneWindow] = []  # as registered: what the next task works on
-        self._test_windows: list[SceneWindow] = []
+        # what the next task works on: the provider's windows now, taken again at every registration and task
+        self._train_windows: list[SceneWindow] = provider.train_windows()
+        self._test_windows: list[SceneWindow] = provider.test_windows()
         self._registered_counts: tuple[int, int] | None = None
         self._global: GlobalModel | None = None
         self._optimizer_memory = OptimizerMemory()  # used when the server says keep_client_optimizer_state

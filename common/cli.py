@@ -29,7 +29,7 @@ COMMANDS = {
         "fedvru.server.trajectory_benchmark",
         "Benchmark forecasters: ETH/UCY leave-one-scene-out, or clients across ETH/UCY, SDD and nuScenes.",
     ),
-    "track": ("fedvru.perception.mot", "Track MOTChallenge detections with SORT and write MOTChallenge tracks."),
+    "track": ("fedvru.perception.mot", "Track MOTChallenge detections (ocbyte or the reference SORT) and write MOTChallenge tracks."),
     "perceive": (
         "fedvru.perception.cli",
         "Detect, track and turn into trajectories what a camera saw (video, camera, images, det.txt, or emulated).",

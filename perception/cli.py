@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import get_args
 
 from fedvru.perception.calibration import load_calibration
-from fedvru.perception.chain import DEFAULT_OPENCV_THREADS, PERCEPTION_SORT_CONFIG, VRU_LABELS, PerceptionConfig
+from fedvru.perception.chain import DEFAULT_OPENCV_THREADS, VRU_LABELS, PerceptionConfig
 from fedvru.perception.detection import Backend, DetectorSpec
 from fedvru.perception.emulation import EmulatorConfig
 from fedvru.perception.inputs import detector_spec, open_source
@@ -33,15 +32,9 @@ from fedvru.perception.kinds import SOURCE_KINDS, DetectorKind
 from fedvru.perception.outputs import perceive_to_directory
 from fedvru.perception.preview import PREVIEW_MODES
 from fedvru.perception.sources import ETHUCY_VIDEO_FPS
-from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig
+from fedvru.perception.tracking import add_tracker_arguments, tracker_from_args
 
 Options = tuple[tuple[str, str, type, str], ...]  # (flag, config field, type, help)
-# the SORT options --tracker sort takes
-SORT_OPTIONS: Options = (
-    ("--max-age", "max_age", int, "frames a track may coast unmatched"),
-    ("--min-hits", "min_hits", int, "matches before a track is reported"),
-    ("--iou-threshold", "iou_threshold", float, "minimum IoU of a match"),
-)
 # the emulator options --emulate takes
 EMULATOR_OPTIONS: Options = (
     ("--position-noise-px", "position_noise_px", float, "std of a box's ground point on each axis, pixels"),
@@ -104,12 +97,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: %(default)s)",
     )
 
-    tracker = parser.add_argument_group("tracker")
-    tracker.add_argument(
-        "--tracker", choices=TRACKER_KINDS, default=TrackerConfig().kind, help="tracker kind (default: %(default)s)"
-    )
-    add_options(parser.add_argument_group("SORT (--tracker sort only; defaults for trajectories: tracks coast up to 30 frames)"),
-                "sort", SORT_OPTIONS, PERCEPTION_SORT_CONFIG)
+    add_tracker_arguments(parser.add_argument_group("tracker"), PerceptionConfig().tracker)
     add_options(parser.add_argument_group("emulator (--emulate only)"), "emulator", EMULATOR_OPTIONS, EmulatorConfig())
 
 
@@ -131,13 +119,6 @@ def given_options(args: argparse.Namespace, prefix: str, options: Options, appli
     return given
 
 
-def tracker_config(args: argparse.Namespace) -> TrackerConfig:
-    """The tracker the flags set; SORT's flags are an error with another tracker, which would ignore them."""
-    refusal = f" set SORT: they apply to --tracker sort only, not {args.tracker}"
-    given = given_options(args, "sort", SORT_OPTIONS, args.tracker == "sort", refusal)
-    return TrackerConfig(args.tracker, replace(PERCEPTION_SORT_CONFIG, **given))
-
-
 def emulator_config(args: argparse.Namespace, kind: str) -> EmulatorConfig:
     """The emulator the flags set; they are an error with another source, where they would be ignored."""
     refusal = " set the detection emulator: they apply to --emulate only"
@@ -147,7 +128,7 @@ def emulator_config(args: argparse.Namespace, kind: str) -> EmulatorConfig:
 def run(args: argparse.Namespace) -> int:
     kind = next(kind for kind in SOURCE_KINDS if getattr(args, kind) is not None)  # the flags are named by kind
     config = PerceptionConfig(
-        tracker=tracker_config(args),
+        tracker=tracker_from_args(args, PerceptionConfig().tracker),
         classes=tuple(args.classes),
         max_frames=args.max_frames,
         opencv_threads=args.opencv_threads,

@@ -16,8 +16,11 @@ tracking (``fedvru.perception.sort``) and trajectory building never see which ne
 - ``hog``: OpenCV's Dalal–Triggs people detector, weight-free. Its boxes are the 64×128
   training window, which holds about 16 px of margin around the person on every side
   (Dalal & Triggs 2005), so they are shrunk by 16/64 of the width and 16/128 of the height on
-  each side to fit the person. Its scores are SVM margins, not probabilities: the confidence
-  threshold applies to the margin.
+  each side to fit the person. The window's person is 96 px tall and the image pyramid only
+  shrinks, so by default the frame is upscaled for people down to 38 px. Its scores are SVM
+  margins, not probabilities: the confidence threshold applies to the margin.
+
+No detector sets OpenCV's thread count: the chain decides it for all its stages at once.
 
 All three share one post-processing: best class per box, confidence > τ (0.4 by default,
 strict like Ultralytics), only the kept classes, class-aware greedy NMS, boxes mapped back to
@@ -56,9 +59,22 @@ MAX_NMS_CANDIDATES = 30000  # Ultralytics' cap on boxes entering NMS
 # two heads leave ~1.7 duplicate boxes per PETS09 frame (pairs at IoU 0.5–0.7 on one walker).
 DEFAULT_NMS_IOU_THRESHOLDS: dict[str, float] = {"onnx": 0.7, "darknet": 0.45, "hog": 0.45}
 
-# HOG window 64×128 with ~16 px of margin around the person on each side (Dalal & Triggs 2005).
+# HOG window 64×128 with ~16 px of margin around the person on each side (Dalal & Triggs 2005),
+# so the person it fits is 96 px tall.
 HOG_MARGIN_X_FRAC = 16 / 64
 HOG_MARGIN_Y_FRAC = 16 / 128
+HOG_WINDOW_PERSON_HEIGHT_PX = 128 * (1 - 2 * HOG_MARGIN_Y_FRAC)
+# HOG's image pyramid only shrinks, so nobody shorter than the window's person is found: by default
+# the frame is upscaled to bring a person this tall up to it. Measured on the PETS09 video (people
+# 37–96 px) against YOLO-Fastest-XL at 608 px: see HogPeopleDetector.
+HOG_MIN_PERSON_HEIGHT_PX = 38  # PETS09's smallest walkers
+HOG_PYRAMID_SCALE = 1.2  # between pyramid levels: OpenCV's 1.05 costs 3× the time, 1.3 finds 1/6 fewer
+HOG_WINDOW_STRIDE_PX = 8  # OpenCV's block stride, the finest it allows; 16 loses most people
+HOG_PADDING_PX = 8  # windows may reach past the frame's edge; nearly free
+# OpenCV merges overlapping windows and keeps clusters of more than this many: its default 2 drops
+# people seen by few windows at step 1.2 (recall 0.69, not 0.77); 0 leaves raw windows, 1/5 of them
+# matching no XL box at confidence 0.4.
+HOG_GROUP_THRESHOLD = 1
 
 # Cyclist rule: a person box over a bicycle box.
 CYCLIST_MIN_OVERLAP = 0.3  # intersection / the smaller box's area (side and front views give ~0.5–0.7)
@@ -114,8 +130,8 @@ class DetectorSpec:
     kind: DetectorKind
     model_path: Path | None = None  # the .onnx file, or Darknet's .weights
     config_path: Path | None = None  # Darknet's .cfg
-    # Network input side; None: 640 (ONNX), the cfg's width × height (Darknet), the frame as is
-    # (HOG, where it is the longer side the frame is resized to: upscale for people < ~100 px).
+    # Network input side; None: 640 (ONNX), the cfg's width × height (Darknet). For HOG the longer
+    # side the frame is resized to; None: upscaled by HOG_WINDOW_PERSON_HEIGHT_PX / HOG_MIN_PERSON_HEIGHT_PX.
     input_size_px: int | None = None
     confidence_threshold: float = 0.4  # for HOG an SVM margin, any real number
     nms_iou_threshold: float | None = None  # None: DEFAULT_NMS_IOU_THRESHOLDS[kind]
@@ -211,22 +227,21 @@ def cxcywh_to_xyxy(boxes_cxcywh: np.ndarray) -> np.ndarray:
 def nms(
     boxes_xyxy: np.ndarray, scores: np.ndarray, class_ids: np.ndarray, iou_threshold: float, max_keep: int
 ) -> np.ndarray:
-    """Class-aware greedy NMS: indices kept, best first; a box is dropped when its IoU with a better
-    box of the same class exceeds the threshold (Ultralytics' rule), so overlapping boxes of
-    different classes (a rider and the bicycle) both survive."""
+    """Class-aware greedy NMS by OpenCV (``NMSBoxesBatched``): indices kept, best first, ties in input
+    order; a box is dropped when its IoU with a better box of the same class exceeds the threshold
+    (Ultralytics' rule), so overlapping boxes of different classes (a rider and the bicycle) both survive."""
     boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
     if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
-    # Shifting each class to its own region of the plane makes one pass class-aware.
-    offset = 2.0 * float(np.abs(boxes).max()) + 1.0
-    shifted = boxes + (np.asarray(class_ids, dtype=np.float64) * offset)[:, None]
-    remaining = np.argsort(-np.asarray(scores), kind="stable")
-    keep: list[int] = []
-    while remaining.size and len(keep) < max_keep:
-        best, rest = remaining[0], remaining[1:]
-        keep.append(int(best))
-        remaining = rest[iou_matrix(shifted[best : best + 1], shifted[rest])[0] <= iou_threshold]
-    return np.array(keep, dtype=np.int64)
+    # OpenCV separates the classes by offsets of (largest coordinate + 1), which holds only for
+    # boxes at non-negative coordinates (a YOLO box may start left of the input); IoU ignores translation.
+    corner = boxes[:, :2] - min(float(boxes.min()), 0.0)
+    xywh = np.column_stack((corner, boxes[:, 2:] - boxes[:, :2]))
+    kept = cv2.dnn.NMSBoxesBatched(
+        xywh, np.asarray(scores, np.float32), np.asarray(class_ids, np.int32), -np.inf, iou_threshold
+    )
+    # OpenCV's top_k caps the candidates before suppression, not the boxes kept: cap afterwards.
+    return np.asarray(kept, dtype=np.int64).reshape(-1)[:max_keep]
 
 
 def postprocess(
@@ -425,13 +440,27 @@ class DarknetDetector:
         image, geometry = stretch(frame_bgr, self.input_width_px, self.input_height_px)
         self._net.setInput(_blob(image))
         rows = np.concatenate([output.reshape(-1, output.shape[-1]) for output in self._net.forward(self._outputs)])
+        # A class score is objectness × class probability, so a row at objectness ≤ τ holds no
+        # detection: dropping it first spares decoding all 5415 × 80 scores at 608 px (1.6 → 0.4 ms a frame).
+        rows = rows[rows[:, 4] > self.spec.confidence_threshold]
         input_size_px = np.array([self.input_width_px, self.input_height_px] * 2, dtype=np.float64)
         boxes = cxcywh_to_xyxy(rows[:, :4] * input_size_px)
         return postprocess(boxes, rows[:, 5:], geometry, self.spec)
 
 
 class HogPeopleDetector:
-    """OpenCV's default HOG + linear SVM people detector, needing no model file."""
+    """OpenCV's default HOG + linear SVM people detector, needing no model file.
+
+    Its defaults were chosen on the PETS09 video (480×360, people 37–96 px), scoring every other
+    frame against YOLO-Fastest-XL at 608 px as pseudo ground truth (IoU ≥ 0.5, confidence 0.4).
+    At the frame's own size with OpenCV's pyramid step 1.05 and grouping 2 it found 1.8 % of the
+    people (110 ms CPU a frame); upscaled ×2 (``input_size_px=960``) 73 % at precision 0.90
+    (556 ms). Upscaling ×2.5 (people ≥ 38 px) with step 1.2 and grouping 1 finds 77 % at
+    precision 0.93 for half that (278 ms). Around it, on every 10th frame: ×3 finds 1 % more for
+    1.5× the time, step 1.3 finds 64 %, window stride 16 under 10 %. The cost grows with the
+    upscaled frame's area: for a larger camera, or people all taller than ~96 px, give
+    ``input_size_px``.
+    """
 
     def __init__(self, spec: DetectorSpec) -> None:
         self.spec = spec
@@ -441,9 +470,18 @@ class HogPeopleDetector:
     def detect(self, frame_bgr: np.ndarray) -> Detections:
         check_frame(frame_bgr)
         height, width = frame_bgr.shape[:2]
-        scale = (self.spec.input_size_px or max(height, width)) / max(height, width)
+        if self.spec.input_size_px is None:
+            scale = HOG_WINDOW_PERSON_HEIGHT_PX / HOG_MIN_PERSON_HEIGHT_PX
+        else:
+            scale = self.spec.input_size_px / max(height, width)
         image, geometry = stretch(frame_bgr, int(round(width * scale)), int(round(height * scale)))
-        rects, weights = self._hog.detectMultiScale(image, winStride=(8, 8), padding=(8, 8), scale=1.05)
+        rects, weights = self._hog.detectMultiScale(
+            image,
+            winStride=(HOG_WINDOW_STRIDE_PX,) * 2,
+            padding=(HOG_PADDING_PX,) * 2,
+            scale=HOG_PYRAMID_SCALE,
+            groupThreshold=HOG_GROUP_THRESHOLD,
+        )
         windows = np.asarray(rects, dtype=np.float64).reshape(-1, 4)  # x, y, w, h
         margins = windows[:, 2:] * [HOG_MARGIN_X_FRAC, HOG_MARGIN_Y_FRAC]
         boxes = np.column_stack((windows[:, :2] + margins, windows[:, :2] + windows[:, 2:] - margins))

@@ -1,4 +1,4 @@
-"""Track MOTChallenge detections with SORT and write MOTChallenge tracks.
+"""Track MOTChallenge detections (ocbyte or the reference SORT) and write MOTChallenge tracks.
 
 MOTChallenge text files (one box a line: ``frame,id,bb_left,bb_top,bb_width,bb_height,conf,
 x,y,z``, 1-based frames) are the common currency of tracking benchmarks, so reading and
@@ -24,9 +24,8 @@ from typing import NamedTuple
 import numpy as np
 
 from fedvru.common.files import atomic_write
-from fedvru.perception.ocbyte import OcByteConfig
 from fedvru.perception.sort import SortConfig, iou_matrix
-from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig, configure_tracker, make_tracker
+from fedvru.perception.tracking import TrackerConfig, add_tracker_arguments, make_tracker, tracker_from_args
 
 logger = logging.getLogger(__name__)
 
@@ -195,19 +194,11 @@ def clear_mot(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--det", type=Path, required=True, help="MOTChallenge detections (det.txt)")
     parser.add_argument("--out", type=Path, required=True, help="where to write the tracks (MOTChallenge format)")
-    parser.add_argument("--tracker", choices=TRACKER_KINDS, default=TrackerConfig().kind,
-                        help="ocbyte keeps identities through occlusions; sort is the reference SORT (default: %(default)s)")
-    sort, ocbyte = SortConfig(), OcByteConfig()
-    parser.add_argument("--max-age", type=int, default=None, help="frames a track may coast unmatched "
-                        f"(default: sort {sort.max_age}, ocbyte {ocbyte.max_age})")
-    parser.add_argument("--min-hits", type=int, default=None, help="matches before a track is reported "
-                        f"(default: sort {sort.min_hits}, ocbyte {ocbyte.min_hits})")
-    parser.add_argument("--iou-threshold", type=float, default=None, help="minimum IoU of a match "
-                        f"(default: sort {sort.iou_threshold}, ocbyte's first stage {ocbyte.match_iou})")
+    add_tracker_arguments(parser, TrackerConfig())
 
 
 def run(args: argparse.Namespace) -> int:
-    config = configure_tracker(args.tracker, max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold)
+    config = tracker_from_args(args, TrackerConfig())
     detections = read_mot_detections(args.det)
     rows = track_sequence(detections, config)
     write_mot_tracks(args.out, rows)

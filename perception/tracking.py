@@ -9,6 +9,7 @@ SORT, reproduced to the digit.
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol, get_args
 
@@ -48,19 +49,46 @@ class TrackerConfig:
         return self.ocbyte.low_score if self.kind == "ocbyte" else None
 
 
+_IOU_FIELDS = {"sort": "iou_threshold", "ocbyte": "match_iou"}  # the minimum IoU of a (first-stage) match
+
+
 def configure_tracker(
-    kind: TrackerKind, *, max_age: int | None = None, min_hits: int | None = None, iou_threshold: float | None = None
+    kind: TrackerKind,
+    base: TrackerConfig = TrackerConfig(),
+    *,
+    max_age: int | None = None,
+    min_hits: int | None = None,
+    iou_threshold: float | None = None,
 ) -> TrackerConfig:
-    """A ``kind`` tracker with the track-management settings given, the tracker's own defaults for the rest.
+    """``base`` with its kind set to ``kind`` and that tracker's track-management settings given, the rest as in ``base``.
 
     Both trackers have a coasting limit, a confirmation count and a minimum IoU of a match (for
     ``ocbyte`` that of its first stage), so one set of command-line options serves either.
     """
-    section, iou_name = ("sort", "iou_threshold") if kind == "sort" else ("ocbyte", "match_iou")
-    given = {"max_age": max_age, "min_hits": min_hits, iou_name: iou_threshold}
-    config = TrackerConfig(kind=kind)
-    tuned = replace(getattr(config, section), **{name: value for name, value in given.items() if value is not None})
-    return replace(config, **{section: tuned})
+    given = {"max_age": max_age, "min_hits": min_hits, _IOU_FIELDS[kind]: iou_threshold}
+    tuned = replace(getattr(base, kind), **{name: value for name, value in given.items() if value is not None})
+    return replace(base, kind=kind, **{kind: tuned})
+
+
+def add_tracker_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, base: TrackerConfig) -> None:
+    """``--tracker`` and the track-management flags of either tracker, their defaults those of ``base``."""
+    defaults = {kind: getattr(base, kind) for kind in TRACKER_KINDS}
+
+    def default_of(name: str) -> str:
+        fields = {kind: _IOU_FIELDS[kind] if name == "iou_threshold" else name for kind in TRACKER_KINDS}
+        return ", ".join(f"{kind} {getattr(defaults[kind], fields[kind])}" for kind in TRACKER_KINDS)
+
+    parser.add_argument("--tracker", choices=TRACKER_KINDS, default=base.kind,
+                        help="ocbyte keeps identities through occlusions; sort is the reference SORT (default: %(default)s)")
+    parser.add_argument("--max-age", type=int, help=f"frames a track may coast unmatched (default: {default_of('max_age')})")
+    parser.add_argument("--min-hits", type=int, help=f"matches before a track is reported (default: {default_of('min_hits')})")
+    parser.add_argument("--iou-threshold", type=float,
+                        help=f"minimum IoU of a (first-stage) match (default: {default_of('iou_threshold')})")
+
+
+def tracker_from_args(args: argparse.Namespace, base: TrackerConfig) -> TrackerConfig:
+    """The tracker the flags of ``add_tracker_arguments`` chose."""
+    return configure_tracker(args.tracker, base, max_age=args.max_age, min_hits=args.min_hits, iou_threshold=args.iou_threshold)
 
 
 def make_tracker(config: TrackerConfig) -> Tracker:

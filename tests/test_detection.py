@@ -20,6 +20,8 @@ from fedvru.perception.detection import (
     CYCLIST,
     HOG_MARGIN_X_FRAC,
     HOG_MARGIN_Y_FRAC,
+    HOG_MIN_PERSON_HEIGHT_PX,
+    HOG_WINDOW_PERSON_HEIGHT_PX,
     LETTERBOX_PAD_VALUE,
     PEDESTRIAN,
     VRU_CLASS_IDS_WITH_MOTORCYCLE,
@@ -260,7 +262,44 @@ def test_nms_keeps_the_best_box_first() -> None:
     boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [20, 20, 30, 30], [0, 0, 10, 10]], float)
     kept = nms(boxes, np.array([0.5, 0.9, 0.4, 0.3]), np.array([0, 0, 0, 1]), 0.5, max_keep=10)
     assert kept.tolist() == [1, 2, 3]
+    assert nms(boxes, np.array([0.5, 0.9, 0.4, 0.3]), np.array([0, 0, 0, 1]), 0.5, max_keep=2).tolist() == [1, 2]
     assert nms(np.zeros((0, 4)), np.zeros(0), np.zeros(0), 0.5, max_keep=10).tolist() == []
+
+
+def test_nms_keeps_classes_apart_at_negative_coordinates() -> None:
+    """OpenCV offsets each class by its largest coordinate + 1: alone, it would let a bicycle box
+    starting left of and above the input suppress a person in the opposite corner."""
+    boxes = np.array([[90, 90, 100, 100], [-5, -5, 7, 7]], float)
+    assert nms(boxes, np.array([0.9, 0.8]), np.array([COCO_PERSON, COCO_BICYCLE]), 0.01, max_keep=10).tolist() == [0, 1]
+
+
+def greedy_nms(
+    boxes: np.ndarray, scores: np.ndarray, class_ids: np.ndarray, iou_threshold: float, max_keep: int
+) -> list[int]:
+    """The rule spelled out: best first, a box is kept unless a kept box of its class overlaps it too much."""
+    keep: list[int] = []
+    for index in np.argsort(-scores, kind="stable"):
+        rivals = [kept for kept in keep if class_ids[kept] == class_ids[index]]
+        if len(keep) < max_keep and (not rivals or iou_matrix(boxes[[index]], boxes[rivals]).max() <= iou_threshold):
+            keep.append(int(index))
+    return keep
+
+
+def test_nms_equals_the_greedy_rule_on_random_boxes() -> None:
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        count = int(rng.integers(1, 120))
+        centres = rng.uniform(-40, 680, (count, 2))
+        if trial % 2:  # crowded: a few clusters of near duplicates, as YOLO heads give
+            centres = rng.uniform(-40, 680, (4, 2))[rng.integers(0, 4, count)] + rng.normal(0, 8, (count, 2))
+        sizes = rng.uniform(4, 200, (count, 2))
+        boxes = np.column_stack((centres - sizes / 2, centres + sizes / 2))
+        scores = rng.uniform(0, 1, count).astype(np.float32)
+        class_ids = rng.integers(0, 4, count)
+        iou_threshold = float(rng.choice([0.3, 0.45, 0.7]))
+        max_keep = int(rng.integers(1, 150))
+        expected = greedy_nms(boxes, scores, class_ids, iou_threshold, max_keep)
+        assert nms(boxes, scores, class_ids, iou_threshold, max_keep).tolist() == expected, f"trial {trial}"
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -412,17 +451,30 @@ def test_darknet_finds_the_walkers_of_pets09(
         assert (overlaps <= 0.45).all(), "Darknet's NMS default (0.45) leaves no duplicate walker"
 
 
-def test_hog_finds_people_on_pets09(pets09_frames: dict[int, np.ndarray]) -> None:
-    detector = load_detector(DetectorSpec("hog", input_size_px=960))  # ×2: HOG's window wants people ≥ ~100 px
-    frame = pets09_frames[200]
-    assert_walkers(detector.detect(frame), frame, minimum=3)
+def test_hog_finds_people_on_pets09_at_its_defaults(pets09_frames: dict[int, np.ndarray]) -> None:
+    detector = load_detector(DetectorSpec("hog"))  # upscaled so that the walkers (37–96 px) reach its window
+    for frame in pets09_frames.values():
+        assert_walkers(detector.detect(frame), frame, minimum=3)
 
 
 class OneWindowHog:
     """Stands in for cv2.HOGDescriptor: one 64×128 window at (100, 40) of the resized frame."""
 
+    def __init__(self) -> None:
+        self.image_shape: tuple[int, ...] = ()
+
     def detectMultiScale(self, image: np.ndarray, **kwargs: object) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+        self.image_shape = image.shape
         return np.array([[100, 40, 64, 128]]), np.array([1.5])
+
+
+def test_hog_upscales_the_smallest_person_to_its_window_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    detector, window = HogPeopleDetector(DetectorSpec("hog")), OneWindowHog()
+    monkeypatch.setattr(detector, "_hog", window)
+    box = detector.detect(grey_frame(360, 480)).boxes_xyxy[0]
+    gain = HOG_WINDOW_PERSON_HEIGHT_PX / HOG_MIN_PERSON_HEIGHT_PX
+    assert window.image_shape == (round(360 * gain), round(480 * gain), 3)
+    assert box[3] - box[1] == pytest.approx(HOG_MIN_PERSON_HEIGHT_PX, rel=1e-3)
 
 
 def test_hog_windows_are_tightened_to_the_person(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -433,6 +485,23 @@ def test_hog_windows_are_tightened_to_the_person(monkeypatch: pytest.MonkeyPatch
     expected = np.array([100 + margin_x, 40 + margin_y, 164 - margin_x, 168 - margin_y]) / 2
     np.testing.assert_allclose(detections.boxes_xyxy, [expected])
     assert detections.class_ids.tolist() == [COCO_PERSON] and detections.scores.tolist() == [1.5]
+
+
+def test_detectors_leave_opencv_threads_to_the_chain(tmp_path: Path) -> None:
+    """The chain sets cv2's thread count for all its stages; loading or running a detector must not change it."""
+    model = write_yolo11_model(tmp_path / "m.onnx", [[320, 320, 64, 128]], [scores_for(COCO_PERSON, 0.9)])
+    specs = [DetectorSpec("onnx", model_path=model), DetectorSpec("hog")]
+    cfg, weights = (models_root() / YOLO_FASTEST / f"yolo-fastest-1.1_body.{suffix}" for suffix in ("cfg", "weights"))
+    if cfg.is_file() and weights.is_file():  # Darknet too, where the shared models are
+        specs.append(DetectorSpec("darknet", model_path=weights, config_path=cfg))
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(3)
+    try:
+        for spec in specs:
+            load_detector(spec).detect(grey_frame(360, 480))
+            assert cv2.getNumThreads() == 3, spec.kind
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def hand_made(boxes: list[list[float]], classes: list[int]) -> Detections:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from pathlib import Path
 
@@ -12,7 +13,9 @@ from conftest import datasets_root
 from fedvru.perception.mot import clear_mot, read_mot_detections, read_mot_tracks, track_sequence, tracks_by_frame
 from fedvru.perception.ocbyte import OcByteConfig, OcByteTracker
 from fedvru.perception.sort import BoxKalmanBank, SortConfig, SortTracker
-from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig, configure_tracker, make_tracker
+from fedvru.perception import cli as perception_cli
+from fedvru.perception import mot
+from fedvru.perception.tracking import TRACKER_KINDS, TrackerConfig, configure_tracker, make_tracker, tracker_from_args
 
 EMPTY = np.empty((0, 5))
 
@@ -182,6 +185,21 @@ def test_configure_tracker_sets_the_kinds_own_fields() -> None:
     tuned = configure_tracker("ocbyte", min_hits=2, iou_threshold=0.25)
     assert tuned.ocbyte == dataclasses.replace(OcByteConfig(), min_hits=2, match_iou=0.25)
     assert configure_tracker("ocbyte") == TrackerConfig()
+    perception = TrackerConfig(kind="sort", sort=SortConfig(max_age=30))  # a base with its own defaults
+    assert configure_tracker("sort", perception, min_hits=1).sort == SortConfig(max_age=30, min_hits=1)
+    assert configure_tracker("ocbyte", perception).kind == "ocbyte"
+
+
+@pytest.mark.parametrize("command", [["track", "--det", "d.txt", "--out", "o.txt"], ["perceive", "--det", "d.txt", "--out", "o"]])
+def test_both_commands_take_the_track_management_flags_for_either_tracker(command: list[str]) -> None:
+    parser = argparse.ArgumentParser()
+    module = {"track": mot, "perceive": perception_cli}[command[0]]
+    module.add_arguments(parser)
+    args = parser.parse_args([*command[1:], "--tracker", "ocbyte", "--max-age", "7", "--iou-threshold", "0.4"])
+    config = tracker_from_args(args, TrackerConfig())
+    assert (config.kind, config.ocbyte.max_age, config.ocbyte.match_iou) == ("ocbyte", 7, 0.4)
+    sort = tracker_from_args(parser.parse_args([*command[1:], "--tracker", "sort", "--min-hits", "5"]), TrackerConfig())
+    assert (sort.kind, sort.sort.min_hits, sort.sort.max_age) == ("sort", 5, SortConfig().max_age)
 
 
 def mot15_dir(sequence: str) -> Path:

@@ -29,10 +29,8 @@ from fedvru.perception.inputs import detector_spec
 from fedvru.perception.outputs import TRACKS_CSV_HEADER
 from fedvru.perception.providers import ContinuousPerceptionProvider
 from fedvru.perception.sources import EmulatedSource, SourceFrame, emulated_world_source
-from fedvru.perception.tracking import TRACKER_KINDS
 from fedvru.perception.trajectories import fit_homography, image_to_world, read_homography
 
-OTHER_TRACKER = next(kind for kind in TRACKER_KINDS if kind != "sort")
 PETS09_VIDEO = datasets_root() / "pets09_vtest" / "vtest.avi"
 YOLO_FASTEST = models_root() / "yolo-fastest-1.1"
 PETS09_FRAMES = 120  # 12 s at 10 frames/s: long enough for windows (8 s), short enough for a ~10 s test
@@ -283,8 +281,7 @@ def test_missing_files_and_missing_settings_are_clear_errors(tmp_path: Path, cap
         (["--det", str(tmp_path / "det.txt"), "--fps", "10"], "detection file not found"),
         (["--images", str(tmp_path), "--detector", "hog"], "no images"),
         (["--images", str(images), "--detector", "hog"], "has no frame rate of its own"),
-        (["--det", str(tmp_path / "det.txt"), "--fps", "10", "--tracker", OTHER_TRACKER, "--max-age", "3"],
-         "--max-age set SORT: they apply to --tracker sort only"),
+        (["--det", str(tmp_path / "det.txt"), "--fps", "10", "--max-age", "-3"], "max_age must be"),
     ]
     for flags, message in cases:
         caplog.clear()
