@@ -103,6 +103,20 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             group.add_argument(_flag(field.name), dest=field.name, default=None, metavar=field.name.upper(), help=help_text)
 
 
+def add_setting_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type, name: str) -> None:
+    """A flag for one field of ``cls`` with the field's type, choices, default and help, for commands that
+    pass a few settings through (``simulate``, the benchmarks) rather than layering files and environment."""
+    field = cls.__dataclass_fields__[name]
+    base, _ = _base_type(_field_types(cls)[name])
+    help_text = f"{field.metadata['help']} (default: {field.default})"
+    if typing.get_origin(base) is Literal:
+        parser.add_argument(_flag(name), dest=name, choices=typing.get_args(base), default=field.default, help=help_text)
+    elif base is bool:
+        parser.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=field.default, help=help_text)
+    else:
+        parser.add_argument(_flag(name), dest=name, type=base, default=field.default, metavar=name.upper(), help=help_text)
+
+
 def read_config_file(path: Path, section: str) -> dict[str, Any]:
     """The ``[section]`` table of a TOML file (a file without tables is one section)."""
     try:

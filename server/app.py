@@ -17,6 +17,7 @@ import asyncio
 import errno
 import gc
 import logging
+import math
 import socket
 import threading
 import time
@@ -39,6 +40,7 @@ from fedvru.proto import federation_pb2_grpc
 from fedvru.server.auth import TokenRegistry, VehicleAuthenticator
 from fedvru.server.config import ServerConfig
 from fedvru.server.driver import RoundDriver
+from fedvru.server.privacy import distributed_update_norm_bound, privacy_settings
 from fedvru.server.service import FederationService
 from fedvru.server.store import StateStore
 from fedvru.server.strategy import ClientFitSettings, LearningRateSchedule, build_strategy
@@ -96,6 +98,7 @@ def create_service(
         raise ConfigError(str(error)) from None
     except OSError as error:
         raise ConfigError(f"cannot create the state folder (state_dir) {config.state_dir}: {error.strerror}") from None
+    check_distributed_noise_fits(config, initial_state)
     store.initialize(config.model, config.model_hparams_json, initial_state)
     strategy = build_strategy(
         config.strategy, fit_settings(config), config.server_learning_rate, config.server_momentum, config.eval_every,
@@ -104,6 +107,22 @@ def create_service(
         server_tau=config.server_tau, lr_schedule=lr_schedule(config),
     )
     return FederationService(config, store, strategy, telemetry)
+
+
+def check_distributed_noise_fits(config: ServerConfig, model_state: dict[str, torch.Tensor]) -> None:
+    """Distributed DP: every honest vehicle's noised update must pass the server's update-norm check."""
+    settings = privacy_settings(config)
+    if settings is None or settings.mode != "distributed":
+        return
+    parameter_count = sum(tensor.numel() for tensor in model_state.values() if tensor.is_floating_point())
+    bound = distributed_update_norm_bound(settings, parameter_count)
+    if bound > config.max_update_l2_norm:
+        raise ConfigError(
+            f"dp_mode distributed: a vehicle's noised update reaches an L2 norm of {bound:.1f} "
+            f"(C + z*C/sqrt(min_fit_results) * (sqrt(d) + 6.5), d = {parameter_count} parameters), over "
+            f"max_update_l2_norm {config.max_update_l2_norm:g}, so the server would refuse honest vehicles: "
+            f"set max_update_l2_norm to at least {math.ceil(bound)}, or lower dp_noise_multiplier or dp_clip_norm"
+        )
 
 
 def _read_pem(path: Path, what: str) -> bytes:

@@ -15,6 +15,15 @@ from fedvru.common.training import ClientOptimizerName, OptimizerStatePolicy
 EncodingName = Literal["raw", "fp16", "int8", "topk"]
 LrScheduleName = Literal["constant", "cosine", "step"]
 DpMode = Literal["central", "distributed"]
+DpAccountantName = Literal["rdp", "pld"]
+
+
+PRIVACY_SETTINGS = (
+    "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon", "dp_mode", "dp_adaptive_clipping",
+    "dp_clip_target_quantile", "dp_clip_learning_rate", "dp_accountant",
+    "min_fit_results",  # distributed DP: the quorum Q each vehicle's noise share zC/sqrt(Q) is sized for
+)
+"""The client-level DP settings (``fedvru.server.privacy``) that ``simulate`` and the benchmarks pass through as flags."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +148,11 @@ class ServerConfig:
     )
     dp_clip_target_quantile: float = setting(0.5, "adaptive clipping: target fraction gamma of updates with norm <= C")
     dp_clip_learning_rate: float = setting(0.2, "adaptive clipping: eta_C in C <- C*exp(-eta_C*(b - gamma))")
+    dp_accountant: DpAccountantName = setting(
+        "rdp",
+        "DP: dp-accounting's accountant composing the rounds: rdp (Renyi DP; milliseconds) or pld (privacy loss "
+        "distributions: a tighter epsilon, seconds of CPU per round)",
+    )
 
     def __post_init__(self) -> None:
         require(self.num_rounds >= 0, "num_rounds must be >= 0")

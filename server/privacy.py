@@ -25,6 +25,7 @@ from __future__ import annotations
 import base64
 import functools
 import json
+import logging
 import math
 import secrets
 from collections import Counter
@@ -33,10 +34,10 @@ from dataclasses import dataclass, replace
 
 import dp_accounting
 import torch
-from dp_accounting import rdp
+from dp_accounting import pld, rdp
 
 from fedvru.common.privacy import clip_update, l2_norm, noise_like
-from fedvru.server.config import DpMode, ServerConfig
+from fedvru.server.config import DpAccountantName, DpMode, ServerConfig
 from fedvru.server.strategy import Aggregator, ClientFitSettings, State, sum_dtype
 
 # A vehicle that clipped sends a norm of C up to float rounding; one whose update was smaller
@@ -68,6 +69,7 @@ class PrivacySettings:
     adaptive_clipping: bool = False
     target_quantile: float = 0.5  # γ
     clip_learning_rate: float = 0.2  # η_C
+    accountant: DpAccountantName = "rdp"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.noise_multiplier) and self.noise_multiplier > 0):
@@ -90,14 +92,28 @@ class RoundPrivacy:
     noise_multiplier: float
 
 
-def epsilon_spent(rounds: Sequence[RoundPrivacy], delta: float) -> float:
-    """ε(δ) of the composition of ``rounds`` (RDP accountant of ``dp-accounting``); 0 for none."""
+def epsilon_spent(rounds: Sequence[RoundPrivacy], delta: float, accountant: DpAccountantName = "rdp") -> float:
+    """ε(δ) of the composition of ``rounds`` by ``dp-accounting``'s RDP or PLD accountant; 0 for none."""
     counts = Counter(rounds)
-    return _epsilon(tuple(sorted((r.sampling_rate, r.noise_multiplier, n) for r, n in counts.items())), delta)
+    return _epsilon(tuple(sorted((r.sampling_rate, r.noise_multiplier, n) for r, n in counts.items())), delta, accountant)
+
+
+class _NonConvergedOrderFilter(logging.Filter):
+    """Drops dp-accounting's warning for an RDP order whose series did not converge (small orders at large q).
+
+    The accountant leaves such an order out of the minimum over orders, so the bound stays valid;
+    logged once per order per call, the warnings would bury the round log.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "failed to converge" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_NonConvergedOrderFilter())
 
 
 @functools.lru_cache(maxsize=256)
-def _epsilon(groups: tuple[tuple[float, float, int], ...], delta: float) -> float:
+def _epsilon(groups: tuple[tuple[float, float, int], ...], delta: float, accountant_name: DpAccountantName) -> float:
     if not groups:
         return 0.0
     event = dp_accounting.ComposedDpEvent(
@@ -106,7 +122,7 @@ def _epsilon(groups: tuple[tuple[float, float, int], ...], delta: float) -> floa
             for q, z, n in groups
         ]
     )
-    accountant = rdp.RdpAccountant()
+    accountant = rdp.RdpAccountant() if accountant_name == "rdp" else pld.PLDAccountant()
     accountant.compose(event)
     return float(accountant.get_epsilon(delta))
 
@@ -207,7 +223,7 @@ class PrivacyMechanism:
             self._generator.set_state(torch.frombuffer(bytearray(base64.b64decode(state["noise_generator"])), dtype=torch.uint8))
             # the adapted C carries on; a fixed C is the configured one
             self.clip_norm = float(state["clip_norm"]) if settings.adaptive_clipping else settings.clip_norm
-        self.epsilon = epsilon_spent(self._ledger, settings.delta)
+        self.epsilon = epsilon_spent(self._ledger, settings.delta, settings.accountant)
 
     @property
     def rounds_spent(self) -> int:
@@ -238,7 +254,7 @@ class PrivacyMechanism:
                 f"{s.noise_multiplier / (2 * COUNT_NOISE_FRACTION):.0f} expected vehicles per round, "
                 f"the fleet of {fleet_size} gives {expected_count:.1f}"
             )
-        epsilon = epsilon_spent([*self._ledger, RoundPrivacy(s.sampling_rate, s.noise_multiplier)], s.delta)
+        epsilon = epsilon_spent([*self._ledger, RoundPrivacy(s.sampling_rate, s.noise_multiplier)], s.delta, s.accountant)
         if s.target_epsilon is not None and epsilon > s.target_epsilon:
             return (
                 f"the privacy budget is spent: another round would raise epsilon from {self.epsilon:.3f} to {epsilon:.3f} "
@@ -277,7 +293,7 @@ class PrivacyMechanism:
         """
         s = self.settings
         self._ledger.append(RoundPrivacy(s.sampling_rate, s.noise_multiplier))
-        self.epsilon = epsilon_spent(self._ledger, s.delta)
+        self.epsilon = epsilon_spent(self._ledger, s.delta, s.accountant)
         stats = {STAT_EPSILON: self.epsilon}
         if s.adaptive_clipping:
             noise = float(torch.randn((), generator=self._generator, dtype=torch.float64))
@@ -285,6 +301,21 @@ class PrivacyMechanism:
             self.clip_norm = aggregator.clip_norm * math.exp(-s.clip_learning_rate * (within - s.target_quantile))
             stats[STAT_WITHIN_CLIP] = within
         return stats
+
+
+# ‖N(0, σ²I_d)‖ ≤ σ(√d + t) except with probability exp(−t²/2) (Gaussian concentration of a
+# 1-Lipschitz function): t = 6.5 leaves one honest update in 10^9 above the bound.
+_NOISE_NORM_TAIL = 6.5
+
+
+def distributed_update_norm_bound(settings: PrivacySettings, parameter_count: int) -> float:
+    """The L2 norm a vehicle's clipped and noised update (distributed mode) stays under: C + zC/√Q·(√d + 6.5).
+
+    The server's ``max_update_l2_norm`` check sees the noised update; below this bound it would
+    refuse honest vehicles.
+    """
+    noise_stddev = settings.noise_multiplier * settings.clip_norm / math.sqrt(settings.quorum)
+    return settings.clip_norm + noise_stddev * (math.sqrt(parameter_count) + _NOISE_NORM_TAIL)
 
 
 def privacy_settings(config: ServerConfig) -> PrivacySettings | None:
@@ -302,4 +333,5 @@ def privacy_settings(config: ServerConfig) -> PrivacySettings | None:
         adaptive_clipping=config.dp_adaptive_clipping,
         target_quantile=config.dp_clip_target_quantile,
         clip_learning_rate=config.dp_clip_learning_rate,
+        accountant=config.dp_accountant,
     )

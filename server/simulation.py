@@ -19,7 +19,6 @@ import socket
 import subprocess
 import sys
 import time
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,8 @@ from tqdm import tqdm
 
 from fedvru.client.cli import dataset_provider
 from fedvru.client.config import ClientConfig
-from fedvru.server.config import ServerConfig
+from fedvru.common.config import add_setting_argument
+from fedvru.server.config import PRIVACY_SETTINGS, ServerConfig
 from fedvru.server.devcerts import DevPki, generate_dev_pki, vehicle_ids
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.service import round_history
@@ -41,17 +41,12 @@ log = logging.getLogger(__name__)
 SERVER_READY_TIMEOUT_S = 120.0
 CLIENT_EXIT_TIMEOUT_S = 60.0
 OPTIMISATION_SETTINGS = (
-    "learning_rate", "lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma", "client_optimizer",
+    "model", "model_hparams_json", "learning_rate", "lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma", "client_optimizer",
     "client_optimizer_state", "server_optimizer", "server_learning_rate", "server_momentum", "server_beta1",
     "server_beta2", "server_tau", "topk_fraction", "topk_error_feedback",
 )
-"""ServerConfig settings ``simulate`` takes as flags of the same name, help and default, and hands to its server."""
-PRIVACY_SETTINGS = (
-    "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon", "dp_mode", "dp_adaptive_clipping",
-    "dp_clip_target_quantile", "dp_clip_learning_rate",
-    "min_fit_results",  # distributed DP: the quorum Q each vehicle's noise share zC/sqrt(Q) is sized for
-)
-"""The client-level DP settings (``fedvru.server.privacy``) ``simulate`` takes the same way."""
+"""ServerConfig settings (the model and its optimisation) ``simulate`` takes as flags of the same name, help and
+default, and hands to its server."""
 TABLE_COLUMNS = (
     ("round", "{:>5}"), ("selected", "{:>8}"), ("completed", "{:>9}"), ("stragglers", "{:>10}"), ("late", "{:>4}"),
     ("train_loss", "{:>10}"),
@@ -132,23 +127,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="vehicles train on their shards run through emulated detections, SORT and trajectory building",
     )
     for name in (*OPTIMISATION_SETTINGS, *PRIVACY_SETTINGS):
-        _add_server_setting(parser, name)
-
-
-def _add_server_setting(parser: argparse.ArgumentParser, name: str) -> None:
-    """A flag for one ServerConfig field, with the field's type, choices, default and help."""
-    spec = ServerConfig.__dataclass_fields__[name]
-    annotation = typing.get_type_hints(ServerConfig)[name]
-    if isinstance(annotation, types.UnionType):  # X | None: a flag of type X, unset by default
-        (annotation,) = (member for member in typing.get_args(annotation) if member is not type(None))
-    flag = "--" + name.replace("_", "-")
-    help_text = f"{spec.metadata['help']} (default: {spec.default})"
-    if typing.get_origin(annotation) is typing.Literal:
-        parser.add_argument(flag, dest=name, choices=typing.get_args(annotation), default=spec.default, help=help_text)
-    elif annotation is bool:
-        parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=spec.default, help=help_text)
-    else:
-        parser.add_argument(flag, dest=name, type=annotation, default=spec.default, metavar=name.upper(), help=help_text)
+        add_setting_argument(parser, ServerConfig, name)
 
 
 def _free_port() -> int:
@@ -343,6 +322,18 @@ def simulate(plan: SimulationPlan) -> list[dict[str, object]]:
     return history
 
 
+def virtual_vehicles(plan: SimulationPlan) -> list[VirtualVehicle]:
+    """The plan's vehicles as virtual vehicles; each builds its shard's windows on first use and keeps them,
+    so one fleet can take part in several federations."""
+    vehicles = []
+    for index in range(plan.clients):
+        config = vehicle_config(plan, index)
+        vehicles.append(
+            VirtualVehicle(f"vehicle-{index}", dataset_provider(config), config.train_seed, config.slowdown, config.dropout_probability)
+        )
+    return vehicles
+
+
 def simulate_in_memory(plan: SimulationPlan, workers: int) -> list[dict[str, object]]:
     """The same federation with its vehicles as virtual vehicles in this process (no network, no TLS).
 
@@ -351,12 +342,7 @@ def simulate_in_memory(plan: SimulationPlan, workers: int) -> list[dict[str, obj
     """
     if (plan.out_dir / "server-state").exists():
         raise ValueError(f"{plan.out_dir} already holds a simulation; choose another --out")
-    vehicles = []
-    for index in range(plan.clients):
-        config = vehicle_config(plan, index)
-        vehicles.append(
-            VirtualVehicle(f"vehicle-{index}", dataset_provider(config), config.train_seed, config.slowdown, config.dropout_probability)
-        )
+    vehicles = virtual_vehicles(plan)
     sys.stdout.write(f"fleet of {plan.clients} virtual vehicles in memory, {workers} worker thread(s)\n{format_header()}\n")
     config = ServerConfig(**{**server_settings(plan), "insecure": True, "metrics_port": 0})  # type: ignore[arg-type]
     with tqdm(total=plan.rounds, desc="rounds", unit="round", file=sys.stderr, leave=False) as progress:

@@ -43,7 +43,8 @@ from fedvru.common.models import TrajectoryModel, build_model, collate_windows, 
 from fedvru.common.social_lstm import best_of_k_errors
 from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
 from fedvru.common.windows import OBS_LEN, SceneWindow
-from fedvru.server.config import ServerConfig
+from fedvru.common.config import add_setting_argument
+from fedvru.server.config import PRIVACY_SETTINGS, ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.service import ModelVersion
 
@@ -74,6 +75,9 @@ PUBLISHED_SLSTM = {"eth": (1.09, 2.35), "hotel": (0.79, 1.76), "univ": (0.67, 1.
 QUICK = {"epochs": 1, "rounds": 2, "best_of": 3, "seeds": 1, "window_stride": 25}
 FULL = {"epochs": 10, "rounds": 10, "best_of": 20, "seeds": 3, "window_stride": 1}
 METRICS = ("ade", "fde")
+# Every scene's vehicle takes part in every round (the quorum is the fleet), so of the DP settings
+# the benchmark takes all but the quorum.
+BENCHMARK_PRIVACY_SETTINGS = tuple(name for name in PRIVACY_SETTINGS if name != "min_fit_results")
 
 Table = dict[str, dict[str, dict[str, float]]]  # method -> test set (or group) -> metric -> metres
 Stats = dict[str, dict[str, dict[str, object]]]  # method -> row -> metric -> {mean, std, per_seed}
@@ -96,6 +100,7 @@ class TrainingPlan:
     best_of: int = FULL["best_of"]
     window_stride: int = FULL["window_stride"]  # keep every n-th training and validation window
     select_on_validation: bool = True  # keep the epoch / round with the best validation ADE, not the last
+    privacy: Mapping[str, object] = field(default_factory=dict)  # client-level DP settings of every federated method
 
     @property
     def trains(self) -> bool:
@@ -236,7 +241,7 @@ def _federated(
         "local_epochs": plan.local_epochs, "batch_size": plan.batch_size, "learning_rate": plan.learning_rate,
         "min_available_clients": everyone, "min_fit_clients": everyone, "min_fit_results": everyone,
         "min_evaluate_clients": everyone, "round_timeout_s": FEDERATED_DEADLINE_S, "eval_timeout_s": FEDERATED_DEADLINE_S,
-        "eval_every": 1, **overrides,
+        "eval_every": 1, **overrides, **plan.privacy,
     }
     states: dict[int, dict[str, torch.Tensor]] = {}
 
@@ -623,6 +628,9 @@ def add_training_arguments(parser: argparse.ArgumentParser, default_methods: Seq
     parser.add_argument("--workers", type=int, default=1, help="units (folds, experiments) x seeds trained in parallel")
     parser.add_argument("--selection", choices=["best-val", "last"], default="best-val",
                         help="checkpoint kept: best validation ADE (default) or the last epoch/round")
+    privacy = parser.add_argument_group("client-level differential privacy of the federated methods (DP-FedAvg)")
+    for name in BENCHMARK_PRIVACY_SETTINGS:
+        add_setting_argument(privacy, ServerConfig, name)
     parser.add_argument("--quick", action="store_true",
                         help=f"smoke test: {q['epochs']} epoch, {q['rounds']} rounds, every {q['window_stride']}th "
                              f"training window, best-of-{q['best_of']}, {q['seeds']} seed (explicit flags still win)")
@@ -647,6 +655,7 @@ def training_from_args(args: argparse.Namespace) -> tuple[TrainingPlan, RunSetti
         adaptive_server_learning_rate=args.adaptive_server_learning_rate,
         mu_sweep=tuple(float(m) for m in args.mu_sweep.split(",") if m), best_of=_budget(args, "best_of"),
         window_stride=_budget(args, "window_stride"), select_on_validation=args.selection == "best-val",
+        privacy={name: getattr(args, name) for name in BENCHMARK_PRIVACY_SETTINGS},
     )
     run = RunSettings(out_dir=args.out, seeds=tuple(range(args.seed, args.seed + seeds)), workers=max(1, args.workers),
                       threads_per_worker=max(1, args.threads))

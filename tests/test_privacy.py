@@ -10,7 +10,7 @@ from pathlib import Path
 import dp_accounting
 import pytest
 import torch
-from dp_accounting import rdp
+from dp_accounting import pld, rdp
 
 from fedvru.common.config import ConfigError, load_config
 from fedvru.common.datasets import GivenWindows
@@ -29,7 +29,9 @@ from fedvru.server.privacy import (
     PrivacySettings,
     RoundPlan,
     RoundPrivacy,
+    distributed_update_norm_bound,
     epsilon_spent,
+    privacy_settings,
 )
 from fedvru.server.selection import poisson_sample
 from fedvru.server.store import ClientRecord
@@ -137,6 +139,25 @@ def test_epsilon_is_the_library_s_and_the_field_notes_figure(q: float, z: float,
     ours = epsilon_spent([RoundPrivacy(q, z)] * rounds, 1e-5)
     assert ours == _library_epsilon(q, z, rounds, 1e-5)
     assert round(ours, 3) == field_notes_epsilon
+
+
+def test_the_pld_accountant_gives_the_library_s_and_the_field_notes_figure() -> None:
+    accountant = pld.PLDAccountant()
+    accountant.compose(
+        dp_accounting.SelfComposedDpEvent(dp_accounting.PoissonSampledDpEvent(0.1, dp_accounting.GaussianDpEvent(1.0)), 100)
+    )
+    ours = epsilon_spent([RoundPrivacy(0.1, 1.0)] * 100, 1e-5, "pld")
+    assert ours == accountant.get_epsilon(1e-5)
+    assert round(ours, 3) == 7.047  # tighter than RDP's 7.904 for the same rounds
+    assert privacy_settings(ServerConfig(insecure=True, dp_noise_multiplier=1.0, dp_accountant="pld")).accountant == "pld"
+
+
+def test_the_accountant_s_left_out_orders_do_not_flood_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    """At q = 0.2 dp-accounting warns for each small RDP order it leaves out; the bound is the same without them."""
+    with caplog.at_level("WARNING"):
+        ours = epsilon_spent([RoundPrivacy(0.2, 0.9)] * 10, 1e-5)
+    assert not [record for record in caplog.records if "converge" in record.getMessage()]
+    assert ours == _library_epsilon(0.2, 0.9, 10, 1e-5)
 
 
 def test_rounds_of_different_sampling_rates_compose() -> None:
@@ -364,3 +385,21 @@ def test_a_restarted_server_resumes_the_open_dp_round_with_its_plan(tmp_path: Pa
     assert phase.aggregator.expected_count == 3.0 and phase.aggregator.clip_norm == 0.3
     assert phase.settings.dp_clip_norm == 0.3 and phase.settings.dp_noise_stddev == 0.0  # central: the server adds it
     restarted.store.close()
+
+
+def test_distributed_mode_refuses_a_norm_check_that_honest_noised_updates_would_fail(tmp_path: Path) -> None:
+    settings = dict(insecure=True, dp_noise_multiplier=2.0, dp_clip_norm=1.0, dp_mode="distributed", min_fit_results=1)
+    tight = ServerConfig(state_dir=tmp_path / "tight", max_update_l2_norm=100.0, **settings)
+    with pytest.raises(ConfigError, match=r"max_update_l2_norm 100.*at least 4\d\d"):
+        create_service(tight, ServerTelemetry(), initial_model_state(tight))
+    roomy = ServerConfig(state_dir=tmp_path / "roomy", **settings)  # the default 1000 holds the 50,402-parameter model
+    create_service(roomy, ServerTelemetry(), initial_model_state(roomy)).store.close()
+    # the bound holds for real noised updates of that size
+    model = initial_model_state(roomy)
+    delta = {name: torch.full_like(t, 1.0) for name, t in model.items() if t.is_floating_point()}
+    count = sum(t.numel() for t in delta.values())
+    mechanism = privacy_settings(roomy)
+    assert mechanism is not None
+    bound = distributed_update_norm_bound(mechanism, count)
+    norms = [l2_norm(private_update(delta, 1.0, 2.0)) for _ in range(20)]
+    assert max(norms) < bound and min(norms) > 0.9 * (bound - 1 - 2.0 * 6.5)
