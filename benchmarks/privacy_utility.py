@@ -20,6 +20,7 @@ of ADE against ε beside it.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -29,11 +30,25 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import torch
 from matplotlib.figure import Figure
 
+from fedvru.common.datasets import (
+    DEFAULT_DURATION_S,
+    EmptyShardError,
+    LabelledRows,
+    SceneRows,
+    SplitsOnceProvider,
+    WindowSplits,
+    deal_tracks,
+    split_scene_by_time,
+    synthetic_shard,
+    windows_of_splits,
+)
+from fedvru.common.ethucy import ethucy_files, read_ethucy_file
 from fedvru.server.config import ServerConfig
-from fedvru.server.memory_fleet import run_in_memory
-from fedvru.server.simulation import SimulationPlan, server_settings, virtual_vehicles
+from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
+from fedvru.server.simulation import SimulationPlan, server_settings
 from round_overhead import machine_info
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
@@ -54,7 +69,7 @@ class Run:
 
 def _plan(args: argparse.Namespace, seed: int, out_dir: Path) -> SimulationPlan:
     return SimulationPlan(
-        clients=args.vehicles, rounds=args.rounds, out_dir=out_dir, data=args.data, dataset="ethucy", seed=seed,
+        clients=args.vehicles, rounds=args.rounds, out_dir=out_dir, data=None, dataset="ethucy", seed=seed,
         strategy="fedavg", proximal_mu=0.0, trim_fraction=0.1, krum_byzantine=1, krum_select=1,
         fraction_fit=args.fraction_fit, round_timeout_s=args.round_timeout_s, local_epochs=args.local_epochs,
         update_encoding="raw", max_slowdown=1.0, dropout_probability=0.0, eval_every=args.rounds,
@@ -72,12 +87,66 @@ def _privacy(args: argparse.Namespace, noise_multiplier: float) -> dict[str, obj
     return {"dp_noise_multiplier": noise_multiplier, "dp_clip_norm": args.clip_norm, "dp_delta": args.delta}
 
 
-def run_grid(args: argparse.Namespace) -> list[Run]:
+@functools.cache
+def _ethucy_recordings(folder: Path) -> tuple[LabelledRows, ...]:
+    return tuple(LabelledRows(path.stem, read_ethucy_file(path), None) for path in ethucy_files(folder))
+
+
+@dataclass(frozen=True)
+class EthUcyPedestrianShare(SplitsOnceProvider):
+    """One vehicle's share of every ETH/UCY recording's pedestrians, each part cut by time into train and test.
+
+    A fleet of hundreds cannot cut eight recordings into time ranges (a hundredth of a scene
+    holds no 8 + 12 step window); dealt by pedestrian (``deal_tracks``), every vehicle sees some
+    of every scene's people, and tests on the last part of its recordings' time like the time split.
+    """
+
+    folder: Path
+    index: int
+    vehicles: int
+
+    @property
+    def domain(self) -> str:
+        return "eth_ucy"
+
+    def _compute_splits(self) -> WindowSplits:
+        shares = [deal_tracks(recording, [1] * self.vehicles)[self.index] for recording in _ethucy_recordings(self.folder)]
+        halves = [split_scene_by_time(SceneRows(share.scene, share.rows)) for share in shares]
+        description = f"pedestrian share {self.index} of {self.vehicles} of {self.folder}"
+        return windows_of_splits(([train for train, _ in halves], [test for _, test in halves]), description)
+
+
+def synthetic_fleet(vehicles: int, data_seed: int, scene_duration_s: float) -> list[VirtualVehicle]:
+    """The synthetic fleet of ``fedvru simulate`` (``synthetic_shard``: one domain and seed per vehicle), each
+    vehicle's scene ``scene_duration_s`` long."""
+    return [
+        VirtualVehicle(f"vehicle-{index}", synthetic_shard(index, vehicles, data_seed, scene_duration_s))
+        for index in range(vehicles)
+    ]
+
+
+def ethucy_fleet(folder: Path, vehicles: int) -> list[VirtualVehicle]:
+    """``vehicles`` vehicles sharing the recordings of ``folder``; a vehicle whose share holds no train or test
+    window (too few pedestrians present for 20 steps) is left out, and the count is said."""
+    fleet = []
+    for index in range(vehicles):
+        share = EthUcyPedestrianShare(folder, index, vehicles)
+        try:
+            share.train_windows()
+        except EmptyShardError:
+            continue
+        fleet.append(VirtualVehicle(f"vehicle-{index}", share))
+    sys.stdout.write(f"{len(fleet)} of {vehicles} vehicles hold train and test windows of {folder}\n")
+    return fleet
+
+
+def run_grid(args: argparse.Namespace, runs_log: Path) -> list[Run]:
     """Every (seed, z) federation on one fleet: the shards come from ``--data-seed``, built once; a seed sets the
-    model's initialisation, the sampling and the vehicles' batch order."""
+    model's initialisation, the sampling and the vehicles' batch order. Each run is appended to ``runs_log``
+    (JSON lines) as it ends, so an interrupted grid keeps what it measured."""
     runs = []
     with tempfile.TemporaryDirectory(prefix="fedvru-privacy-utility-") as scratch:
-        fleet = virtual_vehicles(_plan(args, args.data_seed, Path(scratch)))
+        fleet = ethucy_fleet(args.data, args.vehicles) if args.data else synthetic_fleet(args.vehicles, args.data_seed, args.scene_duration_s)
         for seed in args.seeds:
             base = _plan(args, seed, Path(scratch))
             vehicles = [replace(vehicle, train_seed=seed * 1000 + index) for index, vehicle in enumerate(fleet)]
@@ -97,6 +166,8 @@ def run_grid(args: argparse.Namespace) -> list[Run]:
                     f"ADE {run.ade_m:.3f} FDE {run.fde_m:.3f} ({run.wall_s:.0f} s)\n"
                 )
                 sys.stdout.flush()
+                with runs_log.open("a") as log_file:
+                    log_file.write(json.dumps(run.__dict__) + "\n")
                 runs.append(run)
     return runs
 
@@ -158,7 +229,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--delta", type=float, default=1e-5, help="δ of ε(δ) (default: 1e-5)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds of model, sampling and batches")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the fleet's shards, the same for every run")
-    parser.add_argument("--data", type=Path, default=None, help="ETH/UCY-format folder split across the fleet (default: synthetic crowds)")
+    parser.add_argument("--scene-duration-s", type=float, default=DEFAULT_DURATION_S,
+                        help=f"synthetic fleet: seconds of crowd each vehicle saw (default: {DEFAULT_DURATION_S:g})")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="folder of ETH/UCY-format recordings (e.g. eth_ucy/raw/all_data), its pedestrians dealt among the "
+                             "vehicles (default: synthetic crowds)")
     parser.add_argument("--model", default="lstm-ed", help="registry name of the model (default: lstm-ed)")
     parser.add_argument("--model-hparams-json", default="{}", help="model hyper-parameters (default: {})")
     parser.add_argument("--learning-rate", type=float, default=ServerConfig.learning_rate, help="client learning rate")
@@ -167,6 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--local-epochs", type=int, default=1)
     parser.add_argument("--round-timeout-s", type=float, default=3600.0, help="round deadline (default: 3600: none binds)")
     parser.add_argument("--workers", type=int, default=1, help="threads training the virtual vehicles (default: 1)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1: small models, a shared machine)")
     parser.add_argument("--name", default="", help="suffix of the result files, e.g. ethucy")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default: benchmarks/results)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 20 vehicles, 2 rounds, z 0 and 1, one seed")
@@ -175,9 +251,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.vehicles, args.rounds, args.noise_multipliers, args.seeds = 20, 2, [0.0, 1.0], [0]
     if 0.0 not in args.noise_multipliers:
         args.noise_multipliers = [0.0, *args.noise_multipliers]  # the non-private reference runs in the same benchmark
+    torch.set_num_threads(max(1, args.threads))
     machine = machine_info()
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "privacy_utility" + (f"_{args.name}" if args.name else "")
+    runs_log = args.out / f"{stem}_runs.jsonl"
+    runs_log.unlink(missing_ok=True)
     start_s = time.perf_counter()
-    runs = run_grid(args)
+    runs = run_grid(args, runs_log)
     rows = summarise(runs, args.noise_multipliers)
     wall_s = time.perf_counter() - start_s
     dataset = f"ETH/UCY {args.data}" if args.data else "synthetic crowds"
@@ -201,8 +282,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         + ("met at z = " + ", ".join(f"{row['noise_multiplier']:g}" for row in within) if within else "not met")
         + "\n"
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    stem = "privacy_utility" + (f"_{args.name}" if args.name else "")
     result = {
         "dataset": dataset, "vehicles": args.vehicles, "fraction_fit": args.fraction_fit, "rounds": args.rounds,
         "clip_norm": args.clip_norm, "delta": args.delta, "model": args.model, "model_hparams": json.loads(args.model_hparams_json),

@@ -43,7 +43,7 @@ def perception_config(config: ClientConfig) -> PerceptionConfig:
     defaults = PerceptionConfig()
     kind = defaults.tracker.kind if config.perception_tracker is None else config.perception_tracker
     return PerceptionConfig(
-        tracker=replace(defaults.tracker, kind=kind),  # TrackerConfig names an unknown kind
+        tracker=replace(defaults.tracker, kind=kind),
         max_frames=config.perception_max_frames,
         opencv_threads=config.perception_opencv_threads or defaults.opencv_threads,
     )

@@ -9,7 +9,7 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import DEFAULT_INITIAL_BACKOFF_S, DEFAULT_MAX_BACKOFF_S, DEFAULT_RPC_TIMEOUT_S
-from fedvru.perception.kinds import DetectorKind, SourceKind
+from fedvru.perception.kinds import DetectorKind, SourceKind, TrackerKind
 
 # The token is read from a file or from this variable, never from a setting, so that it shows
 # neither in ``ps`` (a flag) nor in the repr of the config.
@@ -39,7 +39,7 @@ class ClientConfig:
     perceive_shard: bool = setting(
         False,
         "a simulated vehicle: train on its shard (synthetic, ethucy, sdd or nuscenes) as seen through a virtual top-down camera, "
-        "emulated detections → SORT → trajectories, instead of on the annotations themselves",
+        "emulated detections → tracker → trajectories, instead of on the annotations themselves",
     )
     perceive_shard_metres_per_pixel: float = setting(
         0.025, "scale of perceive_shard's virtual top-down camera (0.025: a 1.75 m person is 70 px tall)"
@@ -60,7 +60,9 @@ class ClientConfig:
     perception_model: Path | None = setting(None, "YOLO11 .onnx export, or Darknet .cfg (with perception_weights)")
     perception_weights: Path | None = setting(None, "Darknet .weights beside perception_model's .cfg")
     perception_input_size_px: int | None = setting(None, "detector input side in pixels; None: the model's own")
-    perception_tracker: str | None = setting(None, "tracker kind, as fedvru perceive --tracker takes it; None: the chain's default")
+    perception_tracker: TrackerKind | None = setting(
+        None, "tracker kind (ocbyte, sort), as fedvru perceive --tracker takes it; None: the chain's default"
+    )
     perception_opencv_threads: int | None = setting(
         None, "OpenCV's thread pool for the detector (the chain's stages have threads of their own); None: the chain's default"
     )

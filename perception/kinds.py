@@ -1,6 +1,6 @@
 """The names of perception's choices, importable without OpenCV, SciPy or torch.
 
-A vehicle's configuration names its detector and frame source; loading that configuration (and
+A vehicle's configuration names its detector, frame source and tracker; loading that configuration (and
 every command that does, ``--help`` included) must not pay for the libraries that run them.
 """
 
@@ -11,3 +11,5 @@ from typing import Literal
 DetectorKind = Literal["onnx", "darknet", "hog"]
 SourceKind = Literal["video", "camera", "images", "det", "emulated"]
 SOURCE_KINDS: tuple[SourceKind, ...] = ("video", "camera", "images", "det", "emulated")
+TrackerKind = Literal["ocbyte", "sort"]
+TRACKER_KINDS: tuple[TrackerKind, ...] = ("ocbyte", "sort")

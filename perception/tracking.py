@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass, field, replace
-from typing import Literal, Protocol, get_args
+from typing import Protocol
 
 import numpy as np
 
+from fedvru.perception.kinds import TRACKER_KINDS, TrackerKind
 from fedvru.perception.ocbyte import OcByteConfig, OcByteTracker
 from fedvru.perception.sort import SortConfig, SortFrame, SortTracker
 
-TrackerKind = Literal["ocbyte", "sort"]
-TRACKER_KINDS: tuple[TrackerKind, ...] = get_args(TrackerKind)
 
 
 class Tracker(Protocol):

@@ -213,8 +213,8 @@ def test_client_refuses_uncalibrated_perception_and_lets_a_camera_run() -> None:
     assert load_config(ClientConfig, environ={}, flag_values=camera).perception_max_frames is None  # runs as long as the client
     chosen = load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "sort"})
     assert perception_config(chosen).tracker.kind == "sort"
-    with pytest.raises(ValueError, match="unknown tracker 'nope'"):
-        perception_config(load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "nope"}))
+    with pytest.raises(ConfigError, match="'perception_tracker' is 'nope'; choose one of ocbyte, sort"):
+        load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "nope"})
     for name, value in (("perception_store_max_bytes", "0"), ("perception_store_max_age_s", "-1")):
         with pytest.raises(ConfigError, match=name):
             load_config(ClientConfig, environ={}, flag_values={**camera, name: value})
