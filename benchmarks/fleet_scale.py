@@ -99,7 +99,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fedvru.common.codec import encode_state
 from fedvru.common.config import ENV_PREFIX
-from fedvru.common.models import build_model
+from fedvru.common.models.registry import build_model
 from fedvru.common.retry_policy import heartbeat_due_in_s
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.devcerts import DevPki, generate_dev_pki, vehicle_ids

@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 from matplotlib.figure import Figure
 
-from fedvru.common.datasets import (
+from fedvru.common.data.datasets import (
     DEFAULT_DURATION_S,
     EmptyShardError,
     LabelledRows,
@@ -45,7 +45,7 @@ from fedvru.common.datasets import (
     synthetic_shard,
     windows_of_splits,
 )
-from fedvru.common.ethucy import ethucy_files, read_ethucy_file
+from fedvru.common.data.ethucy import ethucy_files, read_ethucy_file
 from fedvru.server.config import ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.simulation import SimulationPlan, server_settings

@@ -64,7 +64,7 @@ import numpy as np
 import torch
 
 from fedvru.common.codec import ENCODING_BY_NAME, encode_state
-from fedvru.common.models import build_model
+from fedvru.common.models.registry import build_model
 from fedvru.proto import federation_pb2, tensor_pb2
 from fedvru.server.config import EncodingName, ServerConfig
 from fedvru.server.service import PHASE_MARKS, FederationService

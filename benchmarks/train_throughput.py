@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from fedvru.common.ethucy import load_ethucy_dir
-from fedvru.common.models import build_model
-from fedvru.common.training import LocalTrainingConfig, train_local
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.ethucy import load_ethucy_dir
+from fedvru.common.models.registry import build_model
+from fedvru.common.training.local import LocalTrainingConfig, train_local
+from fedvru.common.data.windows import SceneWindow
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"

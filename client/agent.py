@@ -23,13 +23,13 @@ from fedvru.client.config import ClientConfig
 from fedvru.client.connection import FederationConnection, RefusalScope, ServerRefused, Stopped
 from fedvru.client.error_feedback import TopkErrorFeedback
 from fedvru.common.codec import decode_state, encode_state, state_sha256
-from fedvru.common.datasets import DatasetProvider
+from fedvru.common.data.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
-from fedvru.common.models import TrajectoryModel, build_model
-from fedvru.common.privacy import private_update
+from fedvru.common.models.registry import TrajectoryModel, build_model
+from fedvru.common.training.privacy import private_update
 from fedvru.common.retry_policy import heartbeat_due_in_s
-from fedvru.common.training import ClientOptimizerName, LocalTrainingConfig, OptimizerMemory, compute_update, evaluate
-from fedvru.common.windows import SceneWindow
+from fedvru.common.training.local import ClientOptimizerName, LocalTrainingConfig, OptimizerMemory, compute_update, evaluate
+from fedvru.common.data.windows import SceneWindow
 from fedvru.proto import federation_pb2, tensor_pb2
 
 log = logging.getLogger(__name__)

@@ -17,9 +17,9 @@ from fedvru.client.connection import Backoff, FederationConnection, ServerRefuse
 from fedvru.client.security import channel_security
 from fedvru.common.cli import add_config_file_argument
 from fedvru.common.config import add_config_arguments, config_from_args
-from fedvru.common.datasets import AnnotationShard, DatasetProvider, files_shard, synthetic_shard
-from fedvru.common.nuscenes import nuscenes_shard, vru_categories
-from fedvru.common.sdd import sdd_shard, vru_classes
+from fedvru.common.data.datasets import AnnotationShard, DatasetProvider, files_shard, synthetic_shard
+from fedvru.common.data.nuscenes import nuscenes_shard, vru_categories
+from fedvru.common.data.sdd import sdd_shard, vru_classes
 from fedvru.perception.calibration import load_calibration
 from fedvru.perception.chain import PerceptionConfig
 from fedvru.perception.inputs import detector_spec, open_source

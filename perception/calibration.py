@@ -29,7 +29,7 @@ def load_calibration(homography_path: Path | None, metres_per_pixel: float | Non
     """The calibration a homography file or a metres-per-pixel scale gives.
 
     A scale alone suits a top-down camera: it maps pixels to metres with y negated (image y points
-    down), as ``fedvru.common.sdd`` does, so the world frame is right-handed. Without either,
+    down), as ``fedvru.common.data.sdd`` does, so the world frame is right-handed. Without either,
     positions stay in pixels.
     """
     if homography_path is not None and metres_per_pixel is not None:

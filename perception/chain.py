@@ -52,9 +52,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fedvru.common.ethucy import windows_from_rows
-from fedvru.common.sdd import label_windows
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.ethucy import windows_from_rows
+from fedvru.common.data.sdd import label_windows
+from fedvru.common.data.windows import SceneWindow
 from fedvru.perception.calibration import Calibration, Units
 from fedvru.perception.detection import COCO_PERSON, CYCLIST, PEDESTRIAN, Detector, TrackLabelVoter, cyclist_flags
 from fedvru.perception.mot import TrackRow

@@ -7,7 +7,7 @@ import io
 import json
 from pathlib import Path
 
-from fedvru.common.ethucy import write_ethucy_file
+from fedvru.common.data.ethucy import write_ethucy_file
 from fedvru.common.files import atomic_write
 from fedvru.perception.chain import PerceptionConfig, PerceptionResult, run_perception
 from fedvru.perception.inputs import PerceptionInput

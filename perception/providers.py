@@ -12,7 +12,7 @@ from types import TracebackType
 
 import numpy as np
 
-from fedvru.common.datasets import (
+from fedvru.common.data.datasets import (
     AnnotationShard,
     SceneRows,
     Split,
@@ -21,8 +21,8 @@ from fedvru.common.datasets import (
     split_by_time,
     windows_of_splits,
 )
-from fedvru.common.sdd import label_windows
-from fedvru.common.windows import SEQ_LEN, SceneWindow
+from fedvru.common.data.sdd import label_windows
+from fedvru.common.data.windows import SEQ_LEN, SceneWindow
 from fedvru.perception.chain import PerceptionConfig, PerceptionResult, TrajectoryBatch, run_chain, run_perception
 from fedvru.perception.emulation import EmulatorConfig
 from fedvru.perception.inputs import PerceptionInput

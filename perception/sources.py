@@ -21,8 +21,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from fedvru.common.ethucy import TrajectoryFileError, infer_frame_step, read_ethucy_file
-from fedvru.common.windows import FRAME_RATE_HZ
+from fedvru.common.data.ethucy import TrajectoryFileError, infer_frame_step, read_ethucy_file
+from fedvru.common.data.windows import FRAME_RATE_HZ
 from fedvru.perception.calibration import Calibration
 from fedvru.perception.detection import COCO_PERSON, Detections
 from fedvru.perception.emulation import EmulatedFrame, EmulatorConfig, emulate_from_world, image_points

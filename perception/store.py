@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fedvru.common.datasets import LabelledRows
+from fedvru.common.data.datasets import LabelledRows
 from fedvru.common.files import atomic_write
 
 log = logging.getLogger(__name__)

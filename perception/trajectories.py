@@ -16,8 +16,8 @@ Per track, in this order:
    a grid common to all tracks, so agents are co-present at the same instants.
 
 Rows follow the ETH/UCY layout ``frame trajectory_id x y``, with ``frame = 10 k`` (ETH/UCY's
-25 frames/s numbering, frame step 10), so :func:`fedvru.common.ethucy.windows_from_rows` cuts
-them and they can be stored with :func:`fedvru.common.ethucy.write_ethucy_file`. Trajectories
+25 frames/s numbering, frame step 10), so :func:`fedvru.common.data.ethucy.windows_from_rows` cuts
+them and they can be stored with :func:`fedvru.common.data.ethucy.write_ethucy_file`. Trajectories
 stay on the vehicle: nothing here sends them anywhere.
 
 Trajectory ids: ``track_id × SEGMENT_ID_STRIDE + segment_index``, where ``segment_index``
@@ -43,8 +43,8 @@ import numpy as np
 from scipy.signal import savgol_filter
 from scipy.sparse.csgraph import connected_components
 
-from fedvru.common.ethucy import windows_from_rows
-from fedvru.common.windows import FRAME_RATE_HZ, OBS_LEN, SEQ_LEN, SceneWindow
+from fedvru.common.data.ethucy import windows_from_rows
+from fedvru.common.data.windows import FRAME_RATE_HZ, OBS_LEN, SEQ_LEN, SceneWindow
 from fedvru.perception.mot import TrackRow
 
 GroundPoint = Literal["bottom_center", "centroid"]

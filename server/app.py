@@ -35,7 +35,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from prometheus_client import start_http_server
 
 from fedvru.common.config import ConfigError
-from fedvru.common.models import build_model
+from fedvru.common.models.registry import build_model
 from fedvru.proto import federation_pb2_grpc
 from fedvru.server.auth import TokenRegistry, VehicleAuthenticator
 from fedvru.server.config import ServerConfig

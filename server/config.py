@@ -10,7 +10,7 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import reconnect_window_s
-from fedvru.common.training import ClientOptimizerName, OptimizerStatePolicy
+from fedvru.common.training.local import ClientOptimizerName, OptimizerStatePolicy
 
 EncodingName = Literal["raw", "fp16", "int8", "topk"]
 LrScheduleName = Literal["constant", "cosine", "step"]

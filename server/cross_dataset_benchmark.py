@@ -4,7 +4,7 @@ Each client stands for a city's fleet: the five ETH/UCY scenes (``<scene>/test/*
 Social GAN layout, the scenes' full recordings), each SDD video (pedestrians, or cyclists too
 with ``--with-cyclists``; metres through ``estimated_scales.yaml``, 2.5 Hz) and, with
 ``--nuscenes``, each nuScenes location. Every client's agents are dealt 3:1:1 into train,
-validation and test by order of first appearance (:func:`fedvru.common.datasets.deal_tracks`):
+validation and test by order of first appearance (:func:`fedvru.common.data.datasets.deal_tracks`):
 the SDD excerpts last 14-19 s and nuScenes scenes 20 s, too short to cut by time, and one rule
 for every dataset keeps the figures comparable.
 
@@ -30,11 +30,11 @@ from pathlib import Path
 
 import torch
 
-from fedvru.common.datasets import LabelledRows, deal_tracks, require_windows
-from fedvru.common.ethucy import ethucy_files, read_ethucy_file
-from fedvru.common.nuscenes import read_nuscenes, split_tables_path, vru_categories
-from fedvru.common.sdd import sdd_recording, sdd_videos, vru_classes
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.datasets import LabelledRows, deal_tracks, require_windows
+from fedvru.common.data.ethucy import ethucy_files, read_ethucy_file
+from fedvru.common.data.nuscenes import read_nuscenes, split_tables_path, vru_categories
+from fedvru.common.data.sdd import sdd_recording, sdd_videos, vru_classes
+from fedvru.common.data.windows import SceneWindow
 from fedvru.server.trajectory_benchmark import (
     FOLDS,
     FoldData,

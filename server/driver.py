@@ -24,7 +24,7 @@ from fedvru.server.privacy import DpAggregator, PrivacyMechanism, RoundPlan, pri
 from fedvru.server.selection import poisson_sample, sample_clients
 from fedvru.server.service import KIND_EVALUATE, KIND_FIT, FederationService, ModelVersion, OpenPhase, record_accepted
 from fedvru.server.store import PHASE_DONE, PHASE_EVALUATE, PHASE_FAILED, PHASE_FIT, RoundRecord, TaskRecord
-from fedvru.common.training import EvaluationResult
+from fedvru.common.training.local import EvaluationResult
 from fedvru.server.strategy import AggregationError, Aggregator, ClientFitSettings
 from fedvru.server.validation import decode_delta, first_non_finite, parse_update
 

@@ -27,7 +27,7 @@ from typing import TypeVar
 from fedvru.client.agent import CLIENT_ID_FILE, VehicleAgent
 from fedvru.client.config import ClientConfig
 from fedvru.client.connection import ServerRefused
-from fedvru.common.datasets import DatasetProvider
+from fedvru.common.data.datasets import DatasetProvider
 from fedvru.common.files import atomic_write
 from fedvru.proto import federation_pb2
 from fedvru.server.app import create_service, initial_model_state

@@ -36,7 +36,7 @@ import dp_accounting
 import torch
 from dp_accounting import pld, rdp
 
-from fedvru.common.privacy import clip_update, l2_norm, noise_like
+from fedvru.common.training.privacy import clip_update, l2_norm, noise_like
 from fedvru.server.config import DpAccountantName, DpMode, ServerConfig
 from fedvru.server.strategy import Aggregator, ClientFitSettings, State, sum_dtype
 

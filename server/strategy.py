@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from fedvru.common.training import ClientOptimizerName, EvaluationResult, OptimizerStatePolicy
+from fedvru.common.training.local import ClientOptimizerName, EvaluationResult, OptimizerStatePolicy
 from fedvru.server.config import EncodingName, LrScheduleName
 from fedvru.server.server_optimizers import ServerOptimizer, build_server_optimizer
 

@@ -37,12 +37,12 @@ import torch
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-from fedvru.common.datasets import GivenWindows
-from fedvru.common.ethucy import ethucy_files, load_ethucy_files
-from fedvru.common.models import TrajectoryModel, build_model, collate_windows, model_names
-from fedvru.common.social_lstm import best_of_k_errors
-from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import OBS_LEN, SceneWindow
+from fedvru.common.data.datasets import GivenWindows
+from fedvru.common.data.ethucy import ethucy_files, load_ethucy_files
+from fedvru.common.models.registry import TrajectoryModel, build_model, collate_windows, model_names
+from fedvru.common.models.social_lstm import best_of_k_errors
+from fedvru.common.training.local import LocalTrainingConfig, evaluate, train_local
+from fedvru.common.data.windows import OBS_LEN, SceneWindow
 from fedvru.common.config import add_setting_argument
 from fedvru.server.config import PRIVACY_SETTINGS, ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from fedvru.common.codec import decode_state, encode_state
-from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
+from fedvru.common.data.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
 from fedvru.server.app import RunningServer, start_server
 from fedvru.server.config import ServerConfig

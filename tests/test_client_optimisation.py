@@ -13,9 +13,9 @@ import torch
 from fedvru.client.agent import VehicleAgent
 from fedvru.client.config import ClientConfig
 from fedvru.common.codec import decode_state, encode_state, state_sha256
-from fedvru.common.datasets import GivenWindows
-from fedvru.common.models import build_model
-from fedvru.common.training import LocalTrainingConfig, OptimizerMemory, train_local
+from fedvru.common.data.datasets import GivenWindows
+from fedvru.common.models.registry import build_model
+from fedvru.common.training.local import LocalTrainingConfig, OptimizerMemory, train_local
 from fedvru.proto import federation_pb2, tensor_pb2
 from conftest import walker_windows
 

@@ -31,7 +31,7 @@ from fedvru.common.retry_policy import (
     DEFAULT_RPC_TIMEOUT_S,
     grpc_reconnect_options,
 )
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.windows import SceneWindow
 from fedvru.proto import federation_pb2
 from fedvru.server.app import RunningServer
 

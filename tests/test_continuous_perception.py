@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_emulated_source import corridor_rows
 
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.windows import SceneWindow
 from fedvru.perception.calibration import load_calibration
 from fedvru.perception.chain import PerceptionConfig
 from fedvru.perception.emulation import EmulatorConfig

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fedvru.common.cli import main
-from fedvru.common.ethucy import write_ethucy_file
+from fedvru.common.data.ethucy import write_ethucy_file
 from fedvru.server.trajectory_benchmark import FOLDS
 
 from conftest import datasets_root

@@ -12,9 +12,9 @@ from fedvru.client.cli import dataset_provider
 from fedvru.client.config import ClientConfig
 from fedvru.common.cli import main
 from fedvru.common.config import ConfigError
-from fedvru.common.datasets import LabelledRows, TrackSplitProvider, deal_tracks
-from fedvru.common.sdd import SddError, sdd_shard
-from fedvru.common.windows import FRAME_RATE_HZ, SceneWindow
+from fedvru.common.data.datasets import LabelledRows, TrackSplitProvider, deal_tracks
+from fedvru.common.data.sdd import SddError, sdd_shard
+from fedvru.common.data.windows import FRAME_RATE_HZ, SceneWindow
 
 from conftest import datasets_root
 from test_nuscenes import ALL_SAMPLES, FixtureAgent, write_database

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fedvru.common.datasets as datasets
-from fedvru.common.datasets import (
+import fedvru.common.data.datasets as datasets
+from fedvru.common.data.datasets import (
     DEFAULT_DURATION_S,
     DatasetProvider,
     EmptyShardError,
@@ -20,9 +20,9 @@ from fedvru.common.datasets import (
     synthetic_shard,
     time_slice,
 )
-from fedvru.common.ethucy import load_ethucy_dir, write_ethucy_file
-from fedvru.common.synthetic import DOMAINS
-from fedvru.common.windows import SEQ_LEN, SceneWindow
+from fedvru.common.data.ethucy import load_ethucy_dir, write_ethucy_file
+from fedvru.common.data.synthetic import DOMAINS
+from fedvru.common.data.windows import SEQ_LEN, SceneWindow
 
 from conftest import datasets_root
 

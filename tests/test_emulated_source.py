@@ -15,9 +15,9 @@ from fedvru.client.cli import dataset_provider
 from fedvru.client.config import ClientConfig
 from fedvru.common.cli import build_parser, main
 from fedvru.common.config import ConfigError, config_from_args, load_config
-from fedvru.common.datasets import files_shard, synthetic_shard
-from fedvru.common.ethucy import read_ethucy_file, windows_from_rows, write_ethucy_file
-from fedvru.common.windows import SEQ_LEN, SceneWindow
+from fedvru.common.data.datasets import files_shard, synthetic_shard
+from fedvru.common.data.ethucy import read_ethucy_file, windows_from_rows, write_ethucy_file
+from fedvru.common.data.windows import SEQ_LEN, SceneWindow
 from fedvru.perception.providers import ContinuousPerceptionProvider, PerceivedShardProvider
 from fedvru.server.devcerts import generate_dev_pki, vehicle_ids
 from fedvru.server.simulation import client_command, plan_from_args

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedvru.common.ethucy import (
+from fedvru.common.data.ethucy import (
     TrajectoryFileError,
     infer_frame_step,
     load_ethucy_dir,
@@ -15,7 +15,7 @@ from fedvru.common.ethucy import (
     windows_from_rows,
     write_ethucy_file,
 )
-from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
 
 from conftest import datasets_root
 

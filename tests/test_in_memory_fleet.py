@@ -12,10 +12,10 @@ import torch
 from fedvru.client.agent import CLIENT_ID_FILE, VehicleAgent
 from fedvru.client.config import ClientConfig
 from fedvru.client.connection import Backoff, FederationConnection
-from fedvru.common.datasets import GivenWindows
+from fedvru.common.data.datasets import GivenWindows
 from fedvru.common.files import atomic_write
-from fedvru.common.models import build_model
-from fedvru.common.training import evaluate
+from fedvru.common.models.registry import build_model
+from fedvru.common.training.local import evaluate
 from fedvru.server.config import ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.trajectory_benchmark import best_round

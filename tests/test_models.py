@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from fedvru.common.metrics import displacement_errors
-from fedvru.common.models import (
+from fedvru.common.training.metrics import displacement_errors
+from fedvru.common.models.registry import (
     TrajectoryModel,
     build_model,
     collate_windows,
     model_names,
     register_model,
 )
-from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
+from fedvru.common.training.local import LocalTrainingConfig, evaluate, train_local
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
 from conftest import walker_windows
 
 

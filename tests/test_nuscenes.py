@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedvru.common.nuscenes import GRID_STEP_S, OBS_HORIZON_S, PRED_HORIZON_S, load_nuscenes
-from fedvru.common.windows import SEQ_LEN, SceneWindow
+from fedvru.common.data.nuscenes import GRID_STEP_S, OBS_HORIZON_S, PRED_HORIZON_S, load_nuscenes
+from fedvru.common.data.windows import SEQ_LEN, SceneWindow
 
 VERSION = "v1.0-fixture"
 NUM_SAMPLES = 24

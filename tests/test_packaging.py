@@ -23,7 +23,8 @@ def test_wheel_holds_only_the_fedvru_namespace(tmp_path: Path) -> None:
     top_level = {name.split("/")[0] for name in names if not name.startswith("fedvru-")}
     assert top_level == {"fedvru"}
     for module in ("proto/federation_pb2.py", "proto/fedvru/v1/federation.proto", "server/service.py",
-                   "client/agent.py", "common/codec.py", "perception/__init__.py"):
+                   "client/agent.py", "common/codec.py", "common/data/windows.py", "common/models/social_lstm.py",
+                   "common/training/local.py", "perception/__init__.py"):
         assert f"fedvru/{module}" in names
     assert not any("/tests/" in name or name.startswith("tests/") for name in names)
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))

@@ -18,9 +18,9 @@ from fedvru.client.cli import dataset_provider, perception_config
 from fedvru.client.config import ClientConfig
 from fedvru.common.cli import main
 from fedvru.common.config import ConfigError, load_config
-from fedvru.common.ethucy import read_ethucy_file, windows_from_rows
-from fedvru.common.synthetic import simulate_crowd
-from fedvru.common.windows import SEQ_LEN
+from fedvru.common.data.ethucy import read_ethucy_file, windows_from_rows
+from fedvru.common.data.synthetic import simulate_crowd
+from fedvru.common.data.windows import SEQ_LEN
 from fedvru.perception.detection import COCO_BICYCLE, COCO_PERSON, CYCLIST, PEDESTRIAN, Detections
 from fedvru.perception.emulation import EmulatorConfig, emulate_from_boxes
 from fedvru.perception.calibration import PIXELS, load_calibration

@@ -13,8 +13,8 @@ import torch
 from dp_accounting import pld, rdp
 
 from fedvru.common.config import ConfigError, load_config
-from fedvru.common.datasets import GivenWindows
-from fedvru.common.privacy import clip_update, l2_norm, private_update
+from fedvru.common.data.datasets import GivenWindows
+from fedvru.common.training.privacy import clip_update, l2_norm, private_update
 from fedvru.server import driver as driver_module
 from fedvru.server.app import create_service, initial_model_state
 from fedvru.server.config import ServerConfig

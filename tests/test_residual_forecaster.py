@@ -8,9 +8,9 @@ import math
 import pytest
 import torch
 
-from fedvru.common.metrics import displacement_errors
-from fedvru.common.models import TrajectoryBatch, TrajectoryModel, build_model, collate_windows
-from fedvru.common.social_lstm import (
+from fedvru.common.training.metrics import displacement_errors
+from fedvru.common.models.registry import TrajectoryBatch, TrajectoryModel, build_model, collate_windows
+from fedvru.common.models.social_lstm import (
     SocialPooling,
     best_of_k_errors,
     from_heading_frame,
@@ -18,8 +18,8 @@ from fedvru.common.social_lstm import (
     neighbour_pairs,
     to_heading_frame,
 )
-from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import OBS_LEN, PRED_LEN
+from fedvru.common.training.local import LocalTrainingConfig, evaluate, train_local
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN
 from conftest import walker_windows
 
 NAME = "slstm-residual-cv"

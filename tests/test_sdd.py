@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedvru.common.datasets import DatasetProvider, EmptyShardError
-from fedvru.common.sdd import (
+from fedvru.common.data.datasets import DatasetProvider, EmptyShardError
+from fedvru.common.data.sdd import (
     SddError,
     load_sdd_video,
     read_sdd_annotations,
@@ -16,7 +16,7 @@ from fedvru.common.sdd import (
     sdd_scale,
     sdd_shard,
 )
-from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN
+from fedvru.common.data.windows import FRAME_RATE_HZ, SEQ_LEN
 
 from conftest import datasets_root
 

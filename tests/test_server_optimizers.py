@@ -12,7 +12,7 @@ import torch
 
 from fedvru.common.cli import build_parser
 from fedvru.common.config import ConfigError, config_from_args
-from fedvru.common.datasets import GivenWindows
+from fedvru.common.data.datasets import GivenWindows
 from fedvru.server.config import ServerConfig
 from fedvru.server.devcerts import DevPki
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory

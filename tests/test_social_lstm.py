@@ -10,8 +10,8 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from fedvru.common.models import TrajectoryBatch, TrajectoryModel, build_model, collate_windows, model_names
-from fedvru.common.social_lstm import (
+from fedvru.common.models.registry import TrajectoryBatch, TrajectoryModel, build_model, collate_windows, model_names
+from fedvru.common.models.social_lstm import (
     BivariateGaussian,
     GaussianLstm,
     GridPooling,
@@ -19,8 +19,8 @@ from fedvru.common.social_lstm import (
     neighbour_pairs,
     rotate_and_mirror,
 )
-from fedvru.common.training import LocalTrainingConfig, evaluate, train_local
-from fedvru.common.windows import OBS_LEN, PRED_LEN
+from fedvru.common.training.local import LocalTrainingConfig, evaluate, train_local
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN
 from conftest import walker_windows
 
 LSTM_MODELS = ("slstm", "olstm", "vlstm")

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedvru.common.ethucy import read_ethucy_file, windows_from_rows
-from fedvru.common.synthetic import DOMAINS, FRAME_STEP, crowd_spec, simulate_crowd, write_synthetic_scenes
-from fedvru.common.windows import FRAME_RATE_HZ
+from fedvru.common.data.ethucy import read_ethucy_file, windows_from_rows
+from fedvru.common.data.synthetic import DOMAINS, FRAME_STEP, crowd_spec, simulate_crowd, write_synthetic_scenes
+from fedvru.common.data.windows import FRAME_RATE_HZ
 
 DURATION_S = 120.0
 SEED = 3

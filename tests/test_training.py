@@ -10,9 +10,9 @@ import pytest
 import torch
 from torch import nn
 
-from fedvru.common.metrics import displacement_errors
-from fedvru.common.models import TrajectoryModel, build_model, collate_windows
-from fedvru.common.training import (
+from fedvru.common.training.metrics import displacement_errors
+from fedvru.common.models.registry import TrajectoryModel, build_model, collate_windows
+from fedvru.common.training.local import (
     LocalTrainingConfig,
     evaluate,
     proximal_term,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import datasets_root
 
-from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN
+from fedvru.common.data.windows import FRAME_RATE_HZ, SEQ_LEN
 from fedvru.perception.mot import TrackRow
 from fedvru.perception.trajectories import (
     SEGMENT_ID_STRIDE,

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
 
 
 @dataclass(frozen=True)
@@ -201,4 +201,4 @@ class LstmEncoderDecoder(TrajectoryModel):
 
 # Registers the Social-LSTM family and the constant-velocity baseline; last, because that module
 # builds on the names above.
-from fedvru.common import social_lstm as _social_lstm  # noqa: E402,F401
+from fedvru.common.models import social_lstm as _social_lstm  # noqa: E402,F401

@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from fedvru.common.metrics import displacement_errors
-from fedvru.common.models import TrajectoryBatch, TrajectoryModel, collate_windows, register_model
-from fedvru.common.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
+from fedvru.common.training.metrics import displacement_errors
+from fedvru.common.models.registry import TrajectoryBatch, TrajectoryModel, collate_windows, register_model
+from fedvru.common.data.windows import OBS_LEN, PRED_LEN, SEQ_LEN, SceneWindow
 
 # Clamps of the Gaussian head keep the NLL and its gradient finite whatever the weights do:
 # sigma in [0.9 mm, 150 m], |rho| <= tanh(5) = 0.99991.

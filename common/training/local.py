@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from fedvru.common.metrics import displacement_errors
-from fedvru.common.models import TrajectoryBatch, TrajectoryModel, collate_windows
-from fedvru.common.windows import SceneWindow
+from fedvru.common.training.metrics import displacement_errors
+from fedvru.common.models.registry import TrajectoryBatch, TrajectoryModel, collate_windows
+from fedvru.common.data.windows import SceneWindow
 
 ClientOptimizerName = Literal["sgd", "adam", "rmsprop"]
 OptimizerStatePolicy = Literal["reset", "keep"]  # a fresh local optimiser every round, or the last round's buffers

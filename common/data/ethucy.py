@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fedvru.common.windows import SEQ_LEN, SceneWindow
+from fedvru.common.data.windows import SEQ_LEN, SceneWindow
 
 NUM_COLUMNS = 4
 _COORD_DECIMALS = 6  # micrometres: far below the ~centimetre annotation noise of ETH/UCY

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from fedvru.common.datasets import (
+from fedvru.common.data.datasets import (
     LabelledRows,
     TrackSplitProvider,
     WindowSplits,
@@ -42,8 +42,8 @@ from fedvru.common.datasets import (
     require_windows,
     split_by_time,
 )
-from fedvru.common.ethucy import windows_from_rows
-from fedvru.common.windows import SceneWindow
+from fedvru.common.data.ethucy import windows_from_rows
+from fedvru.common.data.windows import SceneWindow
 
 SDD_LABELS = ("Pedestrian", "Biker", "Skater", "Cart", "Car", "Bus")
 DEFAULT_CLASSES = ("Pedestrian",)

@@ -36,8 +36,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fedvru.common.datasets import LabelledRows, TrackSplitProvider
-from fedvru.common.windows import FRAME_RATE_HZ, OBS_LEN, PRED_LEN, SceneWindow
+from fedvru.common.data.datasets import LabelledRows, TrackSplitProvider
+from fedvru.common.data.windows import FRAME_RATE_HZ, OBS_LEN, PRED_LEN, SceneWindow
 
 if TYPE_CHECKING:
     from nuscenes.nuscenes import NuScenes

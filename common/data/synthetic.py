@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fedvru.common.ethucy import write_ethucy_file
-from fedvru.common.windows import FRAME_RATE_HZ
+from fedvru.common.data.ethucy import write_ethucy_file
+from fedvru.common.data.windows import FRAME_RATE_HZ
 
 FRAME_STEP = 10
 _SPAWN_ATTEMPTS = 5

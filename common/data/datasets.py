@@ -19,9 +19,9 @@ from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from fedvru.common.ethucy import ethucy_files, read_ethucy_file, windows_from_rows
-from fedvru.common.synthetic import DOMAINS, crowd_spec, simulate_crowd
-from fedvru.common.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
+from fedvru.common.data.ethucy import ethucy_files, read_ethucy_file, windows_from_rows
+from fedvru.common.data.synthetic import DOMAINS, crowd_spec, simulate_crowd
+from fedvru.common.data.windows import FRAME_RATE_HZ, SEQ_LEN, SceneWindow
 
 TEST_FRACTION = 0.2
 TRAIN_FRACTION = 1.0 - TEST_FRACTION
