@@ -75,8 +75,10 @@ PUBLISHED_SLSTM = {"eth": (1.09, 2.35), "hotel": (0.79, 1.76), "univ": (0.67, 1.
 QUICK = {"epochs": 1, "rounds": 2, "best_of": 3, "seeds": 1, "window_stride": 25}
 FULL = {"epochs": 10, "rounds": 10, "best_of": 20, "seeds": 3, "window_stride": 1}
 METRICS = ("ade", "fde")
-# Every scene's vehicle takes part in every round (the quorum is the fleet), so of the DP settings
-# the benchmark takes all but the quorum.
+# ServerConfig settings every federated method takes from flags of the same name: how updates
+# travel, and client-level DP. Every scene's vehicle takes part in every round (the quorum is the
+# fleet), so of the DP settings the benchmark takes all but the quorum.
+ENCODING_SETTINGS = ("update_encoding", "topk_fraction", "topk_error_feedback")
 BENCHMARK_PRIVACY_SETTINGS = tuple(name for name in PRIVACY_SETTINGS if name != "min_fit_results")
 
 Table = dict[str, dict[str, dict[str, float]]]  # method -> test set (or group) -> metric -> metres
@@ -100,7 +102,7 @@ class TrainingPlan:
     best_of: int = FULL["best_of"]
     window_stride: int = FULL["window_stride"]  # keep every n-th training and validation window
     select_on_validation: bool = True  # keep the epoch / round with the best validation ADE, not the last
-    privacy: Mapping[str, object] = field(default_factory=dict)  # client-level DP settings of every federated method
+    federation: Mapping[str, object] = field(default_factory=dict)  # ENCODING_SETTINGS and DP settings of every federated method
 
     @property
     def trains(self) -> bool:
@@ -241,7 +243,7 @@ def _federated(
         "local_epochs": plan.local_epochs, "batch_size": plan.batch_size, "learning_rate": plan.learning_rate,
         "min_available_clients": everyone, "min_fit_clients": everyone, "min_fit_results": everyone,
         "min_evaluate_clients": everyone, "round_timeout_s": FEDERATED_DEADLINE_S, "eval_timeout_s": FEDERATED_DEADLINE_S,
-        "eval_every": 1, **overrides, **plan.privacy,
+        "eval_every": 1, **overrides, **plan.federation,
     }
     states: dict[int, dict[str, torch.Tensor]] = {}
 
@@ -628,6 +630,9 @@ def add_training_arguments(parser: argparse.ArgumentParser, default_methods: Seq
     parser.add_argument("--workers", type=int, default=1, help="units (folds, experiments) x seeds trained in parallel")
     parser.add_argument("--selection", choices=["best-val", "last"], default="best-val",
                         help="checkpoint kept: best validation ADE (default) or the last epoch/round")
+    encoding = parser.add_argument_group("update encoding of the federated methods")
+    for name in ENCODING_SETTINGS:
+        add_setting_argument(encoding, ServerConfig, name)
     privacy = parser.add_argument_group("client-level differential privacy of the federated methods (DP-FedAvg)")
     for name in BENCHMARK_PRIVACY_SETTINGS:
         add_setting_argument(privacy, ServerConfig, name)
@@ -655,7 +660,7 @@ def training_from_args(args: argparse.Namespace) -> tuple[TrainingPlan, RunSetti
         adaptive_server_learning_rate=args.adaptive_server_learning_rate,
         mu_sweep=tuple(float(m) for m in args.mu_sweep.split(",") if m), best_of=_budget(args, "best_of"),
         window_stride=_budget(args, "window_stride"), select_on_validation=args.selection == "best-val",
-        privacy={name: getattr(args, name) for name in BENCHMARK_PRIVACY_SETTINGS},
+        federation={name: getattr(args, name) for name in (*ENCODING_SETTINGS, *BENCHMARK_PRIVACY_SETTINGS)},
     )
     run = RunSettings(out_dir=args.out, seeds=tuple(range(args.seed, args.seed + seeds)), workers=max(1, args.workers),
                       threads_per_worker=max(1, args.threads))

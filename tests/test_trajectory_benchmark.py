@@ -158,17 +158,22 @@ def test_parallel_folds_give_the_serial_numbers(tmp_path: Path) -> None:
         assert list(parallel["slstm-fedavg"]) == ["zara1", "hotel"] + (["avg"] if name.startswith("results") else [])
 
 
-def test_dp_flags_reach_every_federated_method_and_the_curve_reports_epsilon() -> None:
-    """``--dp-noise-multiplier`` and friends make each federated method DP-FedAvg, with ε in its history."""
+def test_dp_and_encoding_flags_reach_every_federated_method_and_the_curve_reports_epsilon() -> None:
+    """``--dp-noise-multiplier`` and friends make each federated method DP-FedAvg, with ε in its history; the update
+    encoding travels with them."""
     parser = argparse.ArgumentParser()
     benchmark.add_training_arguments(parser, benchmark.DEFAULT_METHODS)
-    args = parser.parse_args(["--out", "x", "--methods", "slstm-fedavg", "--dp-noise-multiplier", "0.8", "--dp-clip-norm", "0.3"])
+    args = parser.parse_args(["--out", "x", "--methods", "slstm-fedavg", "--dp-noise-multiplier", "0.8", "--dp-clip-norm", "0.3",
+                              "--update-encoding", "fp16"])
     plan, _ = benchmark.training_from_args(args)
-    assert plan.privacy["dp_noise_multiplier"] == 0.8 and plan.privacy["dp_clip_norm"] == 0.3
-    assert "min_fit_results" not in plan.privacy  # the quorum stays the whole fleet of scenes
+    assert plan.federation["dp_noise_multiplier"] == 0.8 and plan.federation["dp_clip_norm"] == 0.3
+    assert plan.federation["update_encoding"] == "fp16"
+    assert "min_fit_results" not in plan.federation  # the quorum stays the whole fleet of scenes
     clients = {name: walker_windows(6, seed) for seed, name in enumerate(("a", "b", "c"))}
     fold = benchmark.FoldData(clients, {name: walker_windows(2, 9) for name in clients}, {"t": walker_windows(2, 2)})
     dp_plan = dataclasses.replace(plan, model="vlstm", rounds=2, epochs=1)
     _, history, _ = benchmark._federated(dp_plan, fold, dp_plan.federated_overrides("slstm-fedavg"), seed=0)
     epsilons = [entry["epsilon"] for entry in history]
+    parameters = sum(p.numel() for p in benchmark.build_model("vlstm").state_dict().values())
+    assert all(entry["bytes_up"] < 0.6 * 3 * 4 * parameters for entry in history)  # three fp16 updates, not float32
     assert all(epsilon is not None and epsilon > 0 for epsilon in epsilons) and epsilons[0] < epsilons[1]
