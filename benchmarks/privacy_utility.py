@@ -246,6 +246,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--name", default="", help="suffix of the result files, e.g. ethucy")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default: benchmarks/results)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 20 vehicles, 2 rounds, z 0 and 1, one seed")
+    parser.add_argument("--from-runs", type=Path, metavar="RUNS_JSONL",
+                        help="summarise the runs an earlier (e.g. interrupted) grid logged instead of running; the other "
+                             "flags must be that grid's")
     args = parser.parse_args(argv)
     if args.quick:
         args.vehicles, args.rounds, args.noise_multipliers, args.seeds = 20, 2, [0.0, 1.0], [0]
@@ -255,12 +258,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "privacy_utility" + (f"_{args.name}" if args.name else "")
-    runs_log = args.out / f"{stem}_runs.jsonl"
-    runs_log.unlink(missing_ok=True)
-    start_s = time.perf_counter()
-    runs = run_grid(args, runs_log)
+    if args.from_runs is not None:
+        runs = [Run(**json.loads(line)) for line in args.from_runs.read_text().splitlines() if line.strip()]
+        args.seeds = sorted({run.seed for run in runs})
+        args.noise_multipliers = [z for z in args.noise_multipliers if any(run.noise_multiplier == z for run in runs)]
+        wall_s = sum(run.wall_s for run in runs)
+    else:
+        runs_log = args.out / f"{stem}_runs.jsonl"
+        runs_log.unlink(missing_ok=True)
+        start_s = time.perf_counter()
+        runs = run_grid(args, runs_log)
+        wall_s = time.perf_counter() - start_s
     rows = summarise(runs, args.noise_multipliers)
-    wall_s = time.perf_counter() - start_s
     dataset = f"ETH/UCY {args.data}" if args.data else "synthetic crowds"
     sys.stdout.write(
         f"\n{dataset}, {args.vehicles} vehicles, q = {args.fraction_fit:g}, {args.rounds} rounds, C = {args.clip_norm:g}, "

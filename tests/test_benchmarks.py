@@ -70,3 +70,26 @@ def test_startup_benchmark_times_help_a_fresh_server_and_a_restart(tmp_path: Pat
     for spread in report["figures"].values():
         assert len(spread["runs_s"]) == 1 and 0 < spread["median_s"] == spread["max_s"] < 60
     assert set(report["goals"]) == {"fedvru --help < 1 s", "server serving within 2 s of launch"}
+
+
+@pytest.mark.timeout(300)
+def test_privacy_utility_runs_the_non_private_reference_and_dp_beside_it(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "benchmarks" / "privacy_utility.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=290, cwd=REPO_ROOT,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((tmp_path / "privacy_utility.json").read_text())
+    off, on = report["rows"]
+    assert (off["noise_multiplier"], off["epsilon"], off["ade_ratio_to_non_private"]) == (0.0, None, 1.0)
+    assert on["noise_multiplier"] == 1.0 and 0 < on["epsilon"] < 10 and on["ade_m"] > 0
+    assert (tmp_path / "privacy_utility.png").stat().st_size > 0
+    logged = (tmp_path / "privacy_utility_runs.jsonl").read_text().splitlines()
+    assert len(logged) == 2  # every run logged as it ended
+    again = subprocess.run(  # an interrupted grid is summarised from its log, the same figures
+        [sys.executable, str(REPO_ROOT / "benchmarks" / "privacy_utility.py"), "--quick", "--out", str(tmp_path / "again"),
+         "--from-runs", str(tmp_path / "privacy_utility_runs.jsonl")],
+        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
+    )
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert json.loads((tmp_path / "again" / "privacy_utility.json").read_text())["rows"] == report["rows"]
