@@ -26,7 +26,7 @@ Conversion, chosen to match the usual SDD practice:
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping
+from collections.abc import Collection
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -34,14 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from fedvru.common.data.datasets import (
-    LabelledRows,
-    TrackSplitProvider,
-    WindowSplits,
-    label_windows,
-    require_windows,
-    split_by_time,
-)
+from fedvru.common.data.datasets import LabelledRows, TrackSplitProvider, label_windows
 from fedvru.common.data.ethucy import windows_from_rows
 from fedvru.common.data.windows import SceneWindow
 
@@ -150,17 +143,6 @@ def sdd_scale(scales_yaml: str | Path, scene: str, video: str) -> float:
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
         raise SddError(f"{file_path}: {scene}/{video} has no positive 'scale' entry: {entry!r}")
     return float(scale)
-
-
-def labelled_time_splits(
-    rows: np.ndarray, scene: str, labels_by_id: Mapping[int, str], source: str
-) -> WindowSplits:
-    """Train and test windows of one labelled scene, cut by time (``split_by_time``); each must exist."""
-    train, test = split_by_time(rows, scene)
-    return (
-        require_windows(label_windows(train, labels_by_id), "train", source),
-        require_windows(label_windows(test, labels_by_id), "test", source),
-    )
 
 
 def sdd_scene_name(scene: str, video: str) -> str:
