@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter, ScalarFormatter
 
 from fedvru.common.data.datasets import (
     DEFAULT_DURATION_S,
@@ -211,6 +212,9 @@ def plot(rows: Sequence[dict[str, object]], path: Path, title: str) -> None:
         if row["epsilon"] is None:
             axis.axhline(row["ade_m"], color="k", linestyle="--", linewidth=1, label="non-private")
     axis.set_xscale("log")
+    axis.xaxis.set_major_formatter(ScalarFormatter())
+    axis.xaxis.set_minor_formatter(NullFormatter())
+    axis.set_xticks([row["epsilon"] for row in private])
     axis.set_xlabel("ε (δ = 1e-5)")
     axis.set_ylabel("ADE (m)")
     axis.set_title(title, fontsize=9)
@@ -270,7 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = run_grid(args, runs_log)
         wall_s = time.perf_counter() - start_s
     rows = summarise(runs, args.noise_multipliers)
-    dataset = f"ETH/UCY {args.data}" if args.data else "synthetic crowds"
+    dataset = f"ETH/UCY {args.data.name}" if args.data else "synthetic crowds"
     sys.stdout.write(
         f"\n{dataset}, {args.vehicles} vehicles, q = {args.fraction_fit:g}, {args.rounds} rounds, C = {args.clip_norm:g}, "
         f"δ = {args.delta:g}, {len(args.seeds)} seed(s), {wall_s / 60:.1f} min\n"
