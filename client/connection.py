@@ -14,7 +14,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import grpc
 
@@ -33,6 +33,22 @@ GRPC_MESSAGE_LIMIT_BYTES = 16 << 20
 UNREACHABLE_WARNING_INTERVAL_S = 30.0
 
 R = TypeVar("R")
+
+
+def _interruptible(method: Any, request: Any, timeout_s: float) -> Any:
+    """A call with a single response, made through its future and cancelled if the caller is interrupted.
+
+    A signal's KeyboardInterrupt raised inside gRPC's blocking call path can leave the call's
+    state held, and ``Channel.close()`` then deadlocks (grpc/grpc#19973): a vehicle told to stop
+    (SIGINT, SIGTERM) would never exit. Waiting on the future is interruptible, and the call is
+    cancelled before the exception travels on. Failures raise the call itself, a ``grpc.RpcError``.
+    """
+    future = method.future(request, timeout=timeout_s)
+    try:
+        return future.result()
+    except BaseException:
+        future.cancel()
+        raise
 
 
 class RefusalScope(enum.Enum):
@@ -198,7 +214,7 @@ class FederationConnection:
             raise Stopped() from None
 
     def register(self, request: federation_pb2.RegisterRequest) -> federation_pb2.RegisterResponse:
-        return self._with_retries("register", lambda: self._stub.Register(request, timeout=self._rpc_timeout_s))
+        return self._with_retries("register", lambda: _interruptible(self._stub.Register, request, self._rpc_timeout_s))
 
     def heartbeat(self, client_id: str) -> None:
         """One attempt only: a missed beat is harmless and the next one comes soon.
@@ -207,19 +223,21 @@ class FederationConnection:
         """
         try:
             self._attempt(
-                lambda: self._stub.Heartbeat(federation_pb2.HeartbeatRequest(client_id=client_id), timeout=self._rpc_timeout_s)
+                lambda: _interruptible(
+                    self._stub.Heartbeat, federation_pb2.HeartbeatRequest(client_id=client_id), self._rpc_timeout_s
+                )
             )
         except grpc.RpcError as error:
             _raise_if_refused(error)
             log.debug("heartbeat failed: %s", error.code().name)
 
     def leave(self, client_id: str) -> None:
-        self._stub.Leave(federation_pb2.LeaveRequest(client_id=client_id), timeout=self._rpc_timeout_s)
+        _interruptible(self._stub.Leave, federation_pb2.LeaveRequest(client_id=client_id), self._rpc_timeout_s)
 
     def pull_task(self, client_id: str, max_wait_s: float) -> federation_pb2.PullTaskResponse:
         request = federation_pb2.PullTaskRequest(client_id=client_id, max_wait_ms=int(max_wait_s * 1000))
         return self._with_retries(
-            "pull", lambda: self._stub.PullTask(request, timeout=max_wait_s + self._rpc_timeout_s), pull=True
+            "pull", lambda: _interruptible(self._stub.PullTask, request, max_wait_s + self._rpc_timeout_s), pull=True
         )
 
     def download_model(self, client_id: str, version: int) -> bytes:
@@ -251,11 +269,11 @@ class FederationConnection:
                 yield federation_pb2.UpdateChunk(data=part)
 
         return self._with_retries(
-            f"upload of task {task_id}", lambda: self._stub.UploadUpdate(chunks(), timeout=self._rpc_timeout_s)
+            f"upload of task {task_id}", lambda: _interruptible(self._stub.UploadUpdate, chunks(), self._rpc_timeout_s)
         )
 
     def report_evaluation(self, report: federation_pb2.EvaluationReport) -> None:
         self._with_retries(
             f"evaluation report of task {report.task_id}",
-            lambda: self._stub.ReportEvaluation(report, timeout=self._rpc_timeout_s),
+            lambda: _interruptible(self._stub.ReportEvaluation, report, self._rpc_timeout_s),
         )

@@ -14,7 +14,9 @@ import signal
 import subprocess
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator
+from typing import Any
 from pathlib import Path
 
 import grpc
@@ -307,14 +309,26 @@ class Unreachable(grpc.RpcError):
         return ()
 
 
+class FakeUnary:
+    """A stub method as the connection calls it, gRPC's ``.future(request, timeout)``; ``result()`` runs ``answer``."""
+
+    def __init__(self, answer: Callable[[Any, float], Any]) -> None:
+        self._answer = answer
+
+    def future(self, request: Any, timeout: float) -> Any:
+        answer = self._answer
+        return types.SimpleNamespace(result=lambda: answer(request, timeout), cancel=lambda: False)
+
+
 class ReachableAfter:
     """A Register stub failing with UNAVAILABLE ``failures`` times before it answers, each attempt taking 10 s."""
 
     def __init__(self, failures: int) -> None:
         self._failures = failures
         self.now_s = 0.0
+        self.Register = FakeUnary(self._register)
 
-    def Register(self, request: federation_pb2.RegisterRequest, timeout: float) -> federation_pb2.RegisterResponse:
+    def _register(self, request: federation_pb2.RegisterRequest, timeout: float) -> federation_pb2.RegisterResponse:
         self.now_s += 10.0
         if self._failures:
             self._failures -= 1
@@ -329,8 +343,9 @@ class HeldPull:
         self._connection = connection
         self._clock = clock
         self.quiet_while_open_s = -1.0
+        self.PullTask = FakeUnary(self._pull_task)
 
-    def PullTask(self, request: federation_pb2.PullTaskRequest, timeout: float) -> federation_pb2.PullTaskResponse:
+    def _pull_task(self, request: federation_pb2.PullTaskRequest, timeout: float) -> federation_pb2.PullTaskResponse:
         self._clock[0] += 20.0  # the server held the pull 20 s
         self.quiet_while_open_s = self._connection.quiet_for_s()
         return federation_pb2.PullTaskResponse(retry_after_ms=10)
@@ -431,3 +446,25 @@ def test_client_processes_exit_0_at_every_federation_end(make_server: Callable[.
     failed = {log.name: log.read_text()[-1500:] for log, code in exits if code != 0}
     assert not failed, failed
     assert all("federation finished after 2 rounds" in log.read_text() for log, _ in exits)
+
+
+def test_an_interrupted_call_is_cancelled_before_the_interrupt_travels_on() -> None:
+    """SIGINT/SIGTERM raise KeyboardInterrupt wherever the main thread is; inside gRPC's blocking call path it could
+    deadlock Channel.close() (grpc/grpc#19973), so calls wait on their future and cancel it."""
+    cancelled: list[bool] = []
+
+    def interrupted() -> object:
+        raise KeyboardInterrupt
+
+    class Method:
+        def future(self, request: object, timeout: float) -> object:
+            return types.SimpleNamespace(result=interrupted, cancel=lambda: cancelled.append(True))
+
+    connection = connection_to("127.0.0.1:5999", threading.Event())
+    connection._stub = types.SimpleNamespace(Register=Method())  # type: ignore[assignment]
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            connection.register(federation_pb2.RegisterRequest())
+    finally:
+        connection.close()
+    assert cancelled == [True]
