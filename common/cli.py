@@ -86,6 +86,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler.setFormatter(_LogFormatter(LOG_FORMAT))
     logging.basicConfig(level=args.log_level, handlers=[handler])
     signal.signal(signal.SIGTERM, _terminate)
+    # A command started in the background of a script (``cmd &``) inherits SIGINT ignored; a vehicle
+    # or server told to stop with SIGINT must stop wherever it was started.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.handler(args))
     except KeyboardInterrupt:

@@ -196,11 +196,14 @@ def metric(server: RunningServer, name: str, **labels: str) -> float:
     return 0.0 if value is None else value
 
 
-def fedvru_process(args: list[str], log_path: Path, **env: str) -> subprocess.Popen:
+def fedvru_process(
+    args: list[str], log_path: Path, preexec_fn: Callable[[], object] | None = None, **env: str
+) -> subprocess.Popen:
     """Start ``python -m fedvru.<role>`` as a real separate process, logging to a file."""
     handle = log_path.open("w")
     process = subprocess.Popen(
-        [sys.executable, "-m", *args], stdout=handle, stderr=subprocess.STDOUT, env={**os.environ, **env}
+        [sys.executable, "-m", *args], stdout=handle, stderr=subprocess.STDOUT, env={**os.environ, **env},
+        preexec_fn=preexec_fn,
     )
     handle.close()
     return process

@@ -399,6 +399,10 @@ def killed_on_exit(processes: list[subprocess.Popen]) -> Iterator[None]:
                 process.kill()
 
 
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_client_with_no_server_names_the_address_and_stops_on_sigterm_and_sigint(
@@ -406,7 +410,11 @@ def test_a_client_with_no_server_names_the_address_and_stops_on_sigterm_and_sigi
 ) -> None:
     signals = [signal.SIGTERM, signal.SIGINT]
     logs = [tmp_path / f"vehicle-{s.name}.log" for s in signals]
-    clients = [fedvru_process(client_args(unused_tcp_port, tmp_path / s.name), log) for s, log in zip(signals, logs)]
+    # started the way a script's background job is (`fedvru client &` in a non-interactive shell): SIGINT ignored
+    clients = [
+        fedvru_process(client_args(unused_tcp_port, tmp_path / s.name), log, preexec_fn=_ignore_sigint)
+        for s, log in zip(signals, logs)
+    ]
     with killed_on_exit(clients):
         deadline = time.monotonic() + 180  # the imports: seconds, but minutes on a machine shared with benchmarks
         expected = f"cannot reach the server at 127.0.0.1:{unused_tcp_port} for register (UNAVAILABLE"
