@@ -18,8 +18,8 @@ multiplexes K vehicles on one connection instead (HTTP/2 streams) for a lighter 
 
 Each vehicle does what ``fedvru client`` does, without training: register (at most
 ``REGISTER_CONCURRENCY`` registrations in flight), heartbeat after each interval (the one the
-server answers) of quiet and never while a pull is held (``heartbeat_due_in_s``), long-poll PullTask (20 s, the client's default), download the task's model (all chunks, length
-checked; not decoded), upload one small valid delta (seeded N(0, 1e-3) values in the model's
+server answers) of quiet and never while a pull is held (``heartbeat_due_in_s``), long-poll PullTask (20 s, the client's default), take the task's model inline (a model that fits in
+one download chunk comes with its task) or else download it (all chunks, length checked; not decoded), upload one small valid delta (seeded N(0, 1e-3) values in the model's
 shapes, raw float32, 100 examples of the 100 registered) as a header chunk and a data chunk, and
 pull again, until the server says the federation finished. A refused or failed call is counted
 by method and status code and the vehicle pulls again after ``RETRY_S``.
@@ -616,8 +616,11 @@ class Fleet:
         self.model_bytes = received
 
     async def _fit(self, vehicle: Vehicle, task: federation_pb2.Task) -> None:
-        with vehicle.calling():
-            await self._counted("DownloadModel", self._download(vehicle, task.model_version))
+        if task.model_payload:  # inline: the model fits in one chunk, as `fedvru client` takes it
+            self.model_bytes = len(task.model_payload)
+        else:
+            with vehicle.calling():
+                await self._counted("DownloadModel", self._download(vehicle, task.model_version))
         payload = update_payload(task, self._update)
         chunks = (
             federation_pb2.UpdateChunk(

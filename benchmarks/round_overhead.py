@@ -208,7 +208,7 @@ def run_client(job: ClientJob) -> list[ClientTask]:
             task = response.task
             cpu_start = time.process_time()
             if model is None or model.version != task.model_version:
-                payload = connection.download_model(client_id, task.model_version)
+                payload = task.model_payload or connection.download_model(client_id, task.model_version)
                 model = decode_model_payload(payload, task.model_version, task.model_sha256)
             connection.upload_update(client_id, task.task_id, noise_update(task, model, generator))
             tasks.append(ClientTask(task.round, time.process_time() - cpu_start))

@@ -58,13 +58,13 @@ class GlobalModel:
 
 
 def decode_model_payload(payload: bytes, expected_version: int, expected_sha256: str) -> GlobalModel:
-    """Parse a downloaded ModelState and check that it is the version the task names."""
+    """Parse a received ModelState and check that it is the version the task names."""
     message = tensor_pb2.ModelState.FromString(payload)
     state = decode_state(message.tensors)
     digest = state_sha256(state)
     if message.version != expected_version or digest != expected_sha256:
         raise ValueError(
-            f"downloaded model v{message.version} sha256 {digest[:12]} is not the task's v{expected_version} "
+            f"received model v{message.version} sha256 {digest[:12]} is not the task's v{expected_version} "
             f"sha256 {expected_sha256[:12]}"
         )
     return GlobalModel(message.version, digest, message.model_name, message.model_hparams_json, state)
@@ -227,7 +227,7 @@ class VehicleAgent:
             log.info("dropping task %s of round %d (simulated dropout)", task.task_id, task.round)
             self._finished_tasks.add(task.task_id)
             return
-        model = self._global_model(task.model_version, task.model_sha256)
+        model = self._global_model(task)
         if task.kind == federation_pb2.TASK_KIND_FIT:
             self._fit(task, model, received_at)
         elif task.kind == federation_pb2.TASK_KIND_EVALUATE:
@@ -236,10 +236,11 @@ class VehicleAgent:
             log.warning("ignoring task %s of unknown kind %d", task.task_id, task.kind)
             self._finished_tasks.add(task.task_id)
 
-    def _global_model(self, version: int, sha256: str) -> GlobalModel:
-        if self._global is None or self._global.version != version:
-            payload = self._connection.download_model(self.client_id, version)
-            self._global = decode_model_payload(payload, version, sha256)
+    def _global_model(self, task: federation_pb2.Task) -> GlobalModel:
+        """The task's model: inline in the task when it fits in one chunk, else downloaded."""
+        if self._global is None or self._global.version != task.model_version:
+            payload = task.model_payload or self._connection.download_model(self.client_id, task.model_version)
+            self._global = decode_model_payload(payload, task.model_version, task.model_sha256)
         return self._global
 
     def _fit(self, task: federation_pb2.Task, global_model: GlobalModel, received_at: float) -> None:

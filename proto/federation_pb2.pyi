@@ -107,7 +107,7 @@ class RoundConfig(_message.Message):
     def __init__(self, proximal_mu: _Optional[float] = ..., local_epochs: _Optional[int] = ..., batch_size: _Optional[int] = ..., learning_rate: _Optional[float] = ..., update_encoding: _Optional[_Union[_tensor_pb2.Encoding, str]] = ..., topk_fraction: _Optional[float] = ..., update_kind: _Optional[_Union[_tensor_pb2.UpdateKind, str]] = ..., client_optimizer: _Optional[_Union[ClientOptimizer, str]] = ..., keep_client_optimizer_state: _Optional[bool] = ..., topk_error_feedback: _Optional[bool] = ..., dp_clip_norm: _Optional[float] = ..., dp_noise_stddev: _Optional[float] = ...) -> None: ...
 
 class Task(_message.Message):
-    __slots__ = ("task_id", "kind", "round", "model_version", "model_sha256", "config", "deadline_in_ms")
+    __slots__ = ("task_id", "kind", "round", "model_version", "model_sha256", "config", "deadline_in_ms", "model_payload")
     TASK_ID_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
@@ -115,6 +115,7 @@ class Task(_message.Message):
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_IN_MS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_PAYLOAD_FIELD_NUMBER: _ClassVar[int]
     task_id: str
     kind: TaskKind
     round: int
@@ -122,7 +123,8 @@ class Task(_message.Message):
     model_sha256: str
     config: RoundConfig
     deadline_in_ms: int
-    def __init__(self, task_id: _Optional[str] = ..., kind: _Optional[_Union[TaskKind, str]] = ..., round: _Optional[int] = ..., model_version: _Optional[int] = ..., model_sha256: _Optional[str] = ..., config: _Optional[_Union[RoundConfig, _Mapping]] = ..., deadline_in_ms: _Optional[int] = ...) -> None: ...
+    model_payload: bytes
+    def __init__(self, task_id: _Optional[str] = ..., kind: _Optional[_Union[TaskKind, str]] = ..., round: _Optional[int] = ..., model_version: _Optional[int] = ..., model_sha256: _Optional[str] = ..., config: _Optional[_Union[RoundConfig, _Mapping]] = ..., deadline_in_ms: _Optional[int] = ..., model_payload: _Optional[bytes] = ...) -> None: ...
 
 class PullTaskResponse(_message.Message):
     __slots__ = ("task", "retry_after_ms", "federation_finished")

@@ -99,7 +99,7 @@ class ServerConfig:
     offline_after_missed_heartbeats: int = setting(2, "a client silent for this many intervals counts as disconnected")
     max_long_poll_s: float = setting(20.0, "longest a task pull is held open")
     no_task_retry_s: float = setting(0.5, "retry hint sent with an empty pull")
-    chunk_bytes: int = setting(1 << 20, "bytes per model download chunk")
+    chunk_bytes: int = setting(1 << 20, "bytes per model download chunk; a model no larger travels inline with its task")
     max_chunk_bytes: int = setting(4 << 20, "largest upload chunk accepted")
     max_update_bytes: int = setting(
         256 << 20, "largest serialized update accepted (each update is also bounded by the model's own encoded size)"

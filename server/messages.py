@@ -53,6 +53,7 @@ def pull_response(result: PullResult) -> federation_pb2.PullTaskResponse:
                 model_sha256=offer.model_sha256,
                 config=round_config_message(offer.settings),
                 deadline_in_ms=int(offer.deadline_in_s * 1000),
+                model_payload=offer.model_payload,
             )
         )
     return response

@@ -71,6 +71,7 @@ class TaskOffer:
     settings: ClientFitSettings
     model_sha256: str
     deadline_in_s: float
+    model_payload: bytes  # the model inline, when it fits in one download chunk; b"": download it
 
 
 @dataclass(frozen=True)
@@ -271,7 +272,10 @@ class FederationService:
                 self._told_finished.add(client_id)
                 return PullResult(None, 0.0, True)
             offer = self._offer_for(client_id)
-        return PullResult(offer, 0.0, False) if offer is not None else None
+        if offer is None:
+            return None
+        self.telemetry.bytes_down.inc(len(offer.model_payload))
+        return PullResult(offer, 0.0, False)
 
     def no_task(self) -> PullResult:
         return PullResult(None, self.config.no_task_retry_s, False)
@@ -302,11 +306,15 @@ class FederationService:
         task = phase.pending_by_client.get(client_id)
         if task is None:
             return None
+        payload = self.model.payload
+        inline = payload if len(payload) <= self.config.chunk_bytes else b""
+        phase.bump("bytes_down", len(inline))
         return TaskOffer(
             task=task,
             settings=phase.settings,
             model_sha256=self.model.sha256,
             deadline_in_s=max(0.0, phase.record.deadline_unix - self.clock()),
+            model_payload=inline,
         )
 
     def model_payload(self, client_id: str, version: int) -> bytes:

@@ -223,9 +223,11 @@ def test_a_vehicle_whose_model_version_moved_on_drops_the_task_and_trains_the_ne
     tmp_path: Path,
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    # both vehicles are asked each round (over-selection); the first result closes it
+    # both vehicles are asked each round (over-selection); the first result closes it; 1 KiB chunks
+    # keep the model out of the task (no inline copy), so the vehicle downloads it
     server = make_server(
-        num_rounds=2, min_available_clients=2, fraction_fit=0.5, min_fit_clients=1, over_selection=2.0, round_timeout_s=60.0
+        num_rounds=2, min_available_clients=2, fraction_fit=0.5, min_fit_clients=1, over_selection=2.0, round_timeout_s=60.0,
+        chunk_bytes=1024,
     )
     fast = raw_client(server.port)
     fast.register()

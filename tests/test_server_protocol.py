@@ -48,6 +48,25 @@ def test_round_aggregates_weighted_deltas_from_two_clients(make_server, raw_clie
     assert server.service.history()[0]["completed"] == 2
 
 
+@pytest.mark.parametrize("chunk_bytes", [1 << 20, 1024])
+def test_a_model_that_fits_in_one_chunk_travels_inline_with_its_task(make_server, raw_client, chunk_bytes: int) -> None:
+    server = make_server(min_available_clients=1, min_fit_clients=1, chunk_bytes=chunk_bytes, round_timeout_s=60.0)
+    client = raw_client(server.port)
+    client.register()
+    task = client.pull_task()
+    downloaded = b"".join(
+        chunk.data
+        for chunk in client.stub.DownloadModel(
+            federation_pb2.DownloadModelRequest(client_id=client.client_id, version=task.model_version), timeout=10
+        )
+    )
+    fits = len(downloaded) <= chunk_bytes
+    assert fits == (chunk_bytes == 1 << 20)  # the test's small model fits 1 MiB, not 1 KiB
+    assert task.model_payload == (downloaded if fits else b"")
+    # every byte sent counts, inline or downloaded
+    assert metric(server, "fedvru_bytes_down_total") == len(downloaded) * (2 if fits else 1)
+
+
 def test_long_poll_answers_as_soon_as_work_exists(make_server, raw_client) -> None:
     server = make_server(min_available_clients=2, max_long_poll_s=30.0)
     first, second = raw_client(server.port), raw_client(server.port)
