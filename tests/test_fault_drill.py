@@ -41,7 +41,8 @@ from conftest import fedvru_process
 from fedvru.common.codec import decode_state, encode_state, state_sha256
 from fedvru.common.retry_policy import grpc_reconnect_options
 from fedvru.proto import federation_pb2, federation_pb2_grpc, tensor_pb2
-from fedvru.server.store import KEEP_MODEL_FILES, OPEN_PHASES, PHASE_DONE, PHASE_EVALUATE, PHASE_FIT, StateStore
+from fedvru.server.privacy import RoundPrivacy, epsilon_spent
+from fedvru.server.store import KEEP_MODEL_FILES, OPEN_PHASES, PHASE_DONE, PHASE_EVALUATE, PHASE_FIT, RoundRecord, StateStore
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -64,14 +65,20 @@ STEP_TOLERANCE = 1e-6  # float32 rounding of a weighted mean of deltas of size ~
 R = TypeVar("R")
 
 
-def _server_args(state_dir: Path, port: int) -> list[str]:
+# central DP: every vehicle sampled (q = 1), so each committed round spends a known budget
+DP_NOISE_MULTIPLIER = 1.0
+DP_DELTA = 1e-5
+DP_ARGS = ("--fraction-fit=1.0", f"--dp-noise-multiplier={DP_NOISE_MULTIPLIER}", "--dp-clip-norm=1.0", f"--dp-delta={DP_DELTA}")
+
+
+def _server_args(state_dir: Path, port: int, extra: tuple[str, ...]) -> list[str]:
     """Every round takes all three vehicles; evaluation every round, so that there is an evaluation to kill."""
     return [
         "fedvru.server", f"--state-dir={state_dir}", f"--listen-address=127.0.0.1:{port}", f"--num-rounds={ROUNDS}",
         "--strategy=fedavg", f"--min-available-clients={len(EXAMPLES)}", f"--min-fit-clients={len(EXAMPLES)}",
         "--min-fit-results=1", "--round-timeout-s=10", "--eval-every=1", "--eval-timeout-s=10",
         "--heartbeat-interval-s=1", "--max-long-poll-s=1", "--resume-grace-s=3", "--metrics-port=0",
-        '--model-hparams-json={"hidden_dim": 16, "embedding_dim": 8}', "--insecure",
+        '--model-hparams-json={"hidden_dim": 16, "embedding_dim": 8}', "--insecure", *extra,
     ]
 
 
@@ -297,16 +304,17 @@ class Kill:
 class DrillServer:
     """The server process, restarted on the same port and state folder after every kill."""
 
-    def __init__(self, tmp_path: Path, port: int) -> None:
+    def __init__(self, tmp_path: Path, port: int, extra_args: tuple[str, ...]) -> None:
         self._tmp_path = tmp_path
         self._port = port
+        self._extra_args = extra_args
         self.state_dir = tmp_path / "state"
         self.starts = 0
         self._start()
 
     def _start(self) -> None:
         self.log_path = self._tmp_path / f"server-{self.starts}.log"
-        self.process = fedvru_process(_server_args(self.state_dir, self._port), self.log_path)
+        self.process = fedvru_process(_server_args(self.state_dir, self._port, self._extra_args), self.log_path)
         self.starts += 1
 
     def _check_running(self, what: str) -> None:
@@ -371,16 +379,27 @@ def _stored_models(store: StateStore, ledger: Ledger) -> dict[int, dict[str, tor
     return models
 
 
-def test_kill_9_at_every_phase_loses_and_double_counts_nothing(tmp_path: Path, unused_tcp_port: int) -> None:
+@dataclass(frozen=True)
+class Drill:
+    """A finished drill: where its state is, what the vehicles saw, and when the server was killed."""
+
+    state_dir: Path
+    ledger: Ledger
+    kills: list[Kill]
+    context: str  # for assertion messages: the seed and the kills
+
+
+def run_drill(tmp_path: Path, port: int, extra_args: tuple[str, ...] = ()) -> Drill:
+    """Run the federation to its end, killing the server once at every phase, in a seeded order."""
     seed = int(os.environ.get("FEDVRU_DRILL_SEED", random.randrange(1 << 32)))
     print(f"fault drill seed {seed} (FEDVRU_DRILL_SEED={seed} repeats the kill plan)")
     rng = random.Random(seed)
     plan = rng.sample(KILL_PHASES, len(KILL_PHASES))
     started = time.monotonic()
-    server = DrillServer(tmp_path, unused_tcp_port)
+    server = DrillServer(tmp_path, port, extra_args)
     ledger = Ledger()
     stop = threading.Event()
-    vehicles = [Vehicle(i, unused_tcp_port, ledger, stop, seed) for i in range(len(EXAMPLES))]
+    vehicles = [Vehicle(i, port, ledger, stop, seed) for i in range(len(EXAMPLES))]
     for vehicle in vehicles:
         vehicle.start()
     kills: list[Kill] = []
@@ -406,16 +425,28 @@ def test_kill_9_at_every_phase_loses_and_double_counts_nothing(tmp_path: Path, u
     assert [v.error for v in vehicles] == [None] * len(vehicles), context
     assert all(v.finished for v in vehicles), context
     assert not ledger.violations, f"{ledger.violations}; {context}"
+    assert len(kills) == len(plan) >= 4
+    return Drill(server.state_dir, ledger, kills, context)
 
-    store = StateStore(server.state_dir)
+
+def _committed_rounds(store: StateStore, context: str) -> list[RoundRecord]:
+    """The rounds, checked: each committed once, in order, each on the previous one's model; none left open."""
+    rounds = store.rounds()
+    done = [r for r in rounds if r.phase == PHASE_DONE]
+    assert not [r for r in rounds if r.phase in OPEN_PHASES], context
+    assert [r.round for r in done] == list(range(1, ROUNDS + 1)), context  # every round, once
+    assert [r.closed_unix for r in done] == sorted(r.closed_unix for r in done), context  # in order
+    assert [r.model_version for r in done] == list(range(ROUNDS)), context  # each on the previous one's model
+    assert [(v, r) for v, _, r in store.model_versions()] == [(v, v) for v in range(ROUNDS + 1)], context
+    return done
+
+
+def test_kill_9_at_every_phase_loses_and_double_counts_nothing(tmp_path: Path, unused_tcp_port: int) -> None:
+    drill = run_drill(tmp_path, unused_tcp_port)
+    ledger, context = drill.ledger, drill.context
+    store = StateStore(drill.state_dir)
     try:
-        rounds = store.rounds()
-        done = [r for r in rounds if r.phase == PHASE_DONE]
-        assert not [r for r in rounds if r.phase in OPEN_PHASES], context
-        assert [r.round for r in done] == list(range(1, ROUNDS + 1)), context  # every round, once
-        assert [r.closed_unix for r in done] == sorted(r.closed_unix for r in done), context  # in order
-        assert [r.model_version for r in done] == list(range(ROUNDS)), context  # each on the previous one's model
-        assert [(v, r) for v, _, r in store.model_versions()] == [(v, v) for v in range(ROUNDS + 1)], context
+        done = _committed_rounds(store, context)
         models = _stored_models(store, ledger)
         attempt_of = {task_id: (task.round, task.attempt) for task_id in ledger.updates if (task := store.task(task_id))}
         committing = {(r.round, r.attempt) for r in done}
@@ -437,4 +468,16 @@ def test_kill_9_at_every_phase_loses_and_double_counts_nothing(tmp_path: Path, u
             assert evaluated == reported, f"round {record.round} evaluations; {context}"
     finally:
         store.close()
-    assert len(kills) == len(plan) >= 4
+
+
+def test_kill_9_under_dp_spends_the_budget_of_each_committed_round_once(tmp_path: Path, unused_tcp_port: int) -> None:
+    """A killed round released no noised model, so it spends nothing; a committed one is never forgotten by a restart."""
+    drill = run_drill(tmp_path, unused_tcp_port, DP_ARGS)
+    store = StateStore(drill.state_dir)
+    try:
+        done = _committed_rounds(store, drill.context)
+    finally:
+        store.close()
+    expected = [epsilon_spent([RoundPrivacy(1.0, DP_NOISE_MULTIPLIER)] * r, DP_DELTA) for r in range(1, ROUNDS + 1)]
+    assert [record.stats["epsilon"] for record in done] == pytest.approx(expected, rel=1e-9), drill.context
+    assert all(record.stats["dp_sampling_rate"] == 1.0 for record in done), drill.context
