@@ -55,6 +55,11 @@ Definitions, per fleet size N:
   handshakes included, the idle span left out); per-call latency median / max.
 * server memory: VmRSS before round 1 (N - 1 registered) and at the end of the window, VmHWM
   (peak) at the end; sockets: socket descriptors of the server process at the end of the window.
+* gRPC floor (the reference, run in the same benchmark): before any vehicle registers, the server's
+  CPU per bare gRPC call, ``REFERENCE_CALLS`` health checks over the first ``REFERENCE_CHANNELS``
+  vehicles' own TLS connections (each connection opened by one call first), concurrently. Nothing
+  of fedvru's runs in such a call (no token, no store, no round), so calls per update x the floor
+  is what gRPC alone costs per update here; the rest is fedvru's.
 * server probe: a health check sent every second over a connection of its own, answered by the
   same event loop as the vehicles: its answer time (median / max over the window) is the
   server's backlog, plus this process's own delay; probes without an answer are counted by code.
@@ -118,6 +123,8 @@ RETRY_S = 0.5
 REGISTER_CONCURRENCY = 64
 LOOP_TICK_S = 0.25
 PROBE_INTERVAL_S = 1.0
+REFERENCE_CALLS = 2000
+REFERENCE_CHANNELS = 100
 SERVER_START_TIMEOUT_S = 120.0
 SERVER_EXIT_TIMEOUT_S = 60.0
 FD_MARGIN = 256  # descriptors beyond one per channel: files, pipes, gRPC's own
@@ -288,6 +295,8 @@ class RoundFigures:
 class FleetResult:
     plan: FleetPlan
     finished: bool  # the server finished its rounds within the timeout
+    reference_calls: int  # bare health checks before registration: the gRPC floor
+    reference_server_cpu_s: float
     registration_s: float
     register_latency_s: Spread | None
     idle: Span | None
@@ -321,6 +330,16 @@ class FleetResult:
         return self.window.total_calls / self.accepted_updates if self.accepted_updates else None
 
     @property
+    def grpc_floor_ms_per_call(self) -> float:
+        """Server CPU of one bare gRPC call (a health check over TLS) on this machine, now."""
+        return 1000 * self.reference_server_cpu_s / self.reference_calls
+
+    @property
+    def grpc_floor_ms_per_update(self) -> float | None:
+        """What gRPC alone costs per update: its calls per update at the floor's price."""
+        return None if self.calls_per_update is None else self.calls_per_update * self.grpc_floor_ms_per_call
+
+    @property
     def idle_cpu_ms_per_call(self) -> float | None:
         return 1000 * self.idle.server_cpu_s / self.idle.total_calls if self.idle and self.idle.total_calls else None
 
@@ -345,8 +364,8 @@ class FleetResult:
 
     def as_json(self) -> dict[str, Any]:
         derived = (
-            "accepted_updates", "cpu_ms_per_update", "calls_per_update", "idle_cpu_ms_per_call", "errors_by_code",
-            "every_round_full",
+            "accepted_updates", "cpu_ms_per_update", "calls_per_update", "grpc_floor_ms_per_call", "grpc_floor_ms_per_update",
+            "idle_cpu_ms_per_call", "errors_by_code", "every_round_full",
         )
         spreads = {name: getattr(self, name) for name in ("round_time_s", "wait_between_rounds_s")}
         return {
@@ -538,6 +557,8 @@ class Fleet:
         self.register_latency_s: list[float] = []
         self.registration_s = 0.0
         self.idle: Span | None = None
+        self.reference_calls = 0
+        self.reference_server_cpu_s = 0.0
         self.window_start: Mark | None = None
         self.window_end: Mark | None = None
         self.finished = False  # the window ended with the server's "federation finished"
@@ -719,8 +740,26 @@ class Fleet:
                     self.probe_latency_s.append(time.perf_counter() - started)
             await asyncio.sleep(max(0.0, PROBE_INTERVAL_S - (time.perf_counter() - started)))
 
+    async def _reference_calls(self) -> None:
+        """The gRPC floor: the server's CPU for bare health checks over the vehicles' own connections."""
+        stubs = [health_pb2_grpc.HealthStub(channel) for channel in self._channels[:REFERENCE_CHANNELS]]
+        request = health_pb2.HealthCheckRequest(service="")
+        per_stub = max(1, REFERENCE_CALLS // len(stubs))
+
+        async def check(stub: health_pb2_grpc.HealthStub, calls: int) -> None:
+            for _ in range(calls):
+                await stub.Check(request, timeout=self._plan.timeout_s)
+
+        await asyncio.gather(*(check(stub, 1) for stub in stubs))  # connections and TLS handshakes first
+        start_cpu_s = ProcessSample.read(self._server.pid).cpu_s
+        await asyncio.gather(*(check(stub, per_stub) for stub in stubs))
+        self.reference_server_cpu_s = ProcessSample.read(self._server.pid).cpu_s - start_cpu_s
+        self.reference_calls = per_stub * len(stubs)
+
     async def _take_part_all(self) -> None:
-        """Register N - 1, idle, open the window, register the last; each vehicle takes part from its registration on."""
+        """The gRPC floor; register N - 1, idle, open the window, register the last; each vehicle takes part from its
+        registration on."""
+        await self._reference_calls()
         *first, last = self._vehicles
         started = time.perf_counter()
         for vehicle in first:
@@ -816,6 +855,8 @@ def run_fleet(plan: FleetPlan, work_dir: Path) -> FleetResult:
     return FleetResult(
         plan=plan,
         finished=fleet.finished,
+        reference_calls=fleet.reference_calls,
+        reference_server_cpu_s=fleet.reference_server_cpu_s,
         registration_s=fleet.registration_s,
         register_latency_s=Spread.of(fleet.register_latency_s),
         idle=fleet.idle,
@@ -917,7 +958,7 @@ def print_report(results: Sequence[FleetResult], goal_list: Sequence[Goal], out_
     print(
         _table(
             ("N", "sampled", "rounds", "round s med/max", "wait between s med/max", "updates/round", "server CPU ms/update",
-             "calls/update", "server CPU %", "server probe s med/max", "fleet CPU %", "fleet loop lag s", "vehicle errors"),
+             "calls/update", "gRPC floor ms/call, /update", "server CPU %", "server probe s med/max", "fleet CPU %", "fleet loop lag s", "vehicle errors"),
             [
                 (
                     f"{r.plan.vehicles:,}", f"{r.plan.sampled:,}", f"{len(r.rounds)}/{r.plan.rounds}",
@@ -925,6 +966,8 @@ def print_report(results: Sequence[FleetResult], goal_list: Sequence[Goal], out_
                     _updates_per_round(r),
                     "-" if r.cpu_ms_per_update is None else f"{r.cpu_ms_per_update:.2f}",
                     "-" if r.calls_per_update is None else f"{r.calls_per_update:.2f}",
+                    f"{r.grpc_floor_ms_per_call:.2f}, "
+                    + ("-" if r.grpc_floor_ms_per_update is None else f"{r.grpc_floor_ms_per_update:.2f}"),
                     _percent(r.window.server_core_share), _probe_text(r),
                     _percent(r.window.fleet_core_share), f"{r.loop_lag_max_s:.2f}",
                     _errors_text(r.errors),

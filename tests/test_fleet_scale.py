@@ -28,6 +28,9 @@ def test_quick_fleet_completes_every_round_with_every_vehicles_update(tmp_path: 
     assert result.window.calls["UploadUpdate"] == result.accepted_updates == plan.vehicles * plan.rounds
     assert result.server_sockets >= plan.vehicles  # a connection of its own per vehicle
     assert result.cpu_ms_per_update is not None and result.cpu_ms_per_update > 0
+    # the small model travels inline with its task: a pull and an upload per update, no download
+    assert "DownloadModel" not in result.window.calls and result.calls_per_update == pytest.approx(2, abs=0.1)
+    assert result.reference_calls >= fleet_scale.REFERENCE_CALLS // 2 and result.reference_server_cpu_s > 0
     assert result.idle is not None and result.idle.seconds >= plan.idle_s
     assert result.server_at_end.hwm_kib >= result.server_at_end.rss_kib > 0
     assert result.update_bytes > 0 and result.model_bytes > 0
