@@ -48,9 +48,10 @@ Definitions, per fleet size N:
   the window's end; those after it (the server lingering and exiting) are counted apart. A call
   answered after its deadline ends DEADLINE_EXCEEDED. CANCELLED, within about a second, is the
   server's gRPC core refusing calls that its application takes too slowly: beyond
-  ``grpc.server.max_pending_requests`` (1,000) calls waiting to be handed to the handlers it drops
-  new ones at random, beyond the hard limit (3,000) all of them, before any handler or
-  interceptor sees them.
+  ``max_pending_calls`` (gRPC's ``grpc.server.max_pending_requests``; gRPC's own default of 1,000
+  dropped thousands of calls per run at N = 5,000) calls waiting to be handed to the handlers it
+  drops new ones at random, beyond twice that all of them, before any handler or interceptor
+  sees them.
 * registration time: first Register sent to the last answered (connection set-up and TLS
   handshakes included, the idle span left out); per-call latency median / max.
 * server memory: VmRSS before round 1 (N - 1 registered) and at the end of the window, VmHWM

@@ -257,6 +257,9 @@ async def _new_grpc_server(config: ServerConfig) -> grpc.aio.Server:
             ("grpc.max_send_message_length", max(GRPC_MESSAGE_LIMIT_BYTES, 2 * config.chunk_bytes)),
             # one server per port: a second one must fail to start, not share the vehicles' connections
             ("grpc.so_reuseport", 0),
+            # calls not yet taken by a handler: a round's sampled vehicles call at once, so the queue must hold a round
+            ("grpc.server.max_pending_requests", config.max_pending_calls),
+            ("grpc.server.max_pending_requests_hard_limit", 2 * config.max_pending_calls),
         ],
     )
 

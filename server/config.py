@@ -118,6 +118,11 @@ class ServerConfig:
         "(default: the reconnect window of vehicles with default retry settings)",
     )
     grpc_workers: int = setting(8, "threads for requests' blocking work (disk writes, decoding updates); a waiting vehicle holds none")
+    max_pending_calls: int = setting(
+        20_000,
+        "calls gRPC may hold before a handler takes them (gRPC's own default, 1,000, drops calls as CANCELLED when a "
+        "round's sampled vehicles all call at once); twice this is the hard limit past which every new call is dropped",
+    )
     tls_cert_file: Path | None = setting(None, "server certificate chain (PEM); with tls_key_file it turns on TLS")
     tls_key_file: Path | None = setting(None, "private key (PEM) of tls_cert_file")
     tls_client_ca_file: Path | None = setting(
@@ -226,6 +231,7 @@ class ServerConfig:
             )
         require(math.isfinite(self.resume_grace_s) and self.resume_grace_s >= 0, "resume_grace_s must be finite and >= 0")
         require(self.grpc_workers >= 4, "grpc_workers must be >= 4")
+        require(self.max_pending_calls >= 1, "max_pending_calls must be >= 1")
         require(0 <= self.metrics_port < 65536, "metrics_port must be a port number")
         listen_host, _, listen_port = self.listen_address.rpartition(":")
         require(bool(listen_host), f"listen_address {self.listen_address!r} is not HOST:PORT (like 0.0.0.0:50051)")

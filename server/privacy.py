@@ -32,9 +32,7 @@ from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
-import dp_accounting
 import torch
-from dp_accounting import pld, rdp
 
 from fedvru.common.training.privacy import clip_update, l2_norm, noise_like
 from fedvru.server.config import DpAccountantName, DpMode, ServerConfig
@@ -116,6 +114,11 @@ logging.getLogger("absl").addFilter(_NonConvergedOrderFilter())
 def _epsilon(groups: tuple[tuple[float, float, int], ...], delta: float, accountant_name: DpAccountantName) -> float:
     if not groups:
         return 0.0
+    # Imported here: dp-accounting pulls in SciPy's signal and stats packages (over a second of a server's
+    # start-up), and a federation without DP never needs them.
+    import dp_accounting
+    from dp_accounting import pld, rdp
+
     event = dp_accounting.ComposedDpEvent(
         [
             dp_accounting.SelfComposedDpEvent(dp_accounting.PoissonSampledDpEvent(q, dp_accounting.GaussianDpEvent(z)), n)

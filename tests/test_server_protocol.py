@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 import urllib.request
@@ -9,6 +10,7 @@ import urllib.request
 import grpc
 import pytest
 import torch
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fedvru.proto import federation_pb2, tensor_pb2
 from conftest import RawClient, metric, update_message
@@ -298,3 +300,45 @@ def test_bad_evaluation_reports_are_refused(make_server, raw_client) -> None:
     _expect(lambda: report(round=7), grpc.StatusCode.FAILED_PRECONDITION, "round")
     report()
     _expect(report, grpc.StatusCode.ALREADY_EXISTS, "already")
+
+
+# -- a burst of calls while the server is busy waits for it instead of being dropped --
+
+
+async def _burst_of_health_checks(port: int, calls: int) -> dict[str, int]:
+    outcomes: dict[str, int] = {}
+    async with grpc.aio.insecure_channel(f"127.0.0.1:{port}") as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        await stub.Check(health_pb2.HealthCheckRequest(), timeout=10)  # connected before the burst
+
+        async def check() -> None:
+            try:
+                await stub.Check(health_pb2.HealthCheckRequest(), timeout=30)
+                outcome = "OK"
+            except grpc.aio.AioRpcError as error:
+                outcome = error.code().name
+            outcomes[outcome] = outcomes.get(outcome, 0) + 1
+
+        await asyncio.gather(*(check() for _ in range(calls)))
+    return outcomes
+
+
+@pytest.mark.parametrize(("max_pending_calls", "all_answered"), [(20_000, True), (100, False)])
+def test_calls_arriving_while_the_server_is_busy_wait_up_to_max_pending_calls(
+    make_server, max_pending_calls: int, all_answered: bool
+) -> None:
+    """gRPC holds calls no handler has taken yet; past its pending limit it drops them (CANCELLED).
+
+    A round's sampled vehicles call at once while the server's event loop is busy, so the
+    server's limit (``max_pending_calls``) must hold such a burst; the small limit shows the
+    drop the default of gRPC (1,000) caused at 5,000 vehicles.
+    """
+    server = make_server(max_pending_calls=max_pending_calls)
+    busy_s = 2.0
+    server._runtime.loop.call_soon_threadsafe(time.sleep, busy_s)  # the loop takes no call meanwhile
+    outcomes = asyncio.run(_burst_of_health_checks(server.port, 1_500))
+    assert sum(outcomes.values()) == 1_500
+    if all_answered:
+        assert outcomes == {"OK": 1_500}
+    else:
+        assert outcomes.get("OK", 0) < 1_500 and set(outcomes) <= {"OK", "CANCELLED"}, outcomes
