@@ -6,11 +6,18 @@ is YOLO-Fastest-XL at 608 px at ≥ 25 frames/s on a 2-core computer. Each confi
 figures are the ones that command writes to ``summary.json``: ``chain_fps`` (frames over the wall
 time of the frame loop, model loading and imports excluded) and, where the chain reports them,
 ``stages[stage]["ms_per_frame"]`` for read, detect, track and trajectories (``n/a`` otherwise).
-Each configuration runs ``--repeats`` times, round robin: mean ± sample std. The machine may be
-shared, so the load average is recorded before and after every run; compare figures taken at
-similar load, and read the goal as met only at a load below the core count.
+A stage's time is summed over its workers, so ``detect`` is the time one frame spends in a
+detector, whatever the number of workers (W of them pass a frame every detect / W ms).
 
-    python benchmarks/perception_speed.py [--frames 100] [--repeats 3] [--configs xl-608 hog] [--out DIR]
+Every detector configuration runs at every parallelism of the detect stage given: W detector
+workers (``--workers``) × OpenCV threads (``--opencv-threads``, one pool that the workers share),
+except those with W × threads above the core count, which only contend for the cores. Each runs
+``--repeats`` times, round robin over all of them: mean ± sample std. The machine may be shared,
+so the load average is recorded before and after every run; compare figures taken at similar
+load, and read the goal as met only at a load below the core count.
+
+    python benchmarks/perception_speed.py [--frames 100] [--repeats 3] [--configs xl-608 hog]
+        [--workers 1 2] [--opencv-threads 1 2] [--out DIR]
 """
 
 from __future__ import annotations
@@ -71,11 +78,29 @@ CONFIGS: dict[str, Config] = {
 }
 
 
-def perceive_summary(video: Path, config: Config, models: Path, frames: int | None) -> dict[str, object]:
+@dataclass(frozen=True)
+class Parallelism:
+    """How the detect stage runs: W detector workers, each with its own network, and OpenCV's threads."""
+
+    detector_workers: int
+    opencv_threads: int
+
+    def args(self) -> list[str]:
+        return ["--detector-workers", str(self.detector_workers), "--opencv-threads", str(self.opencv_threads)]
+
+
+def parallelisms(workers: list[int], threads: list[int], cores: int) -> list[Parallelism]:
+    """Every W × threads that fits the cores: more busy threads than cores only contend."""
+    return [Parallelism(w, t) for w in workers for t in threads if w * t <= cores]
+
+
+def perceive_summary(
+    video: Path, config: Config, parallelism: Parallelism, models: Path, frames: int | None
+) -> dict[str, object]:
     """One run of ``fedvru perceive`` in a fresh process; its summary.json."""
     with tempfile.TemporaryDirectory(prefix="perception-speed-") as out:
         command = [sys.executable, "-m", "fedvru.common.cli", "perceive", "--video", str(video), "--out", out]
-        command += ["--no-progress", "--preview", "none", *config.detector_args(models)]
+        command += ["--no-progress", "--preview", "none", *config.detector_args(models), *parallelism.args()]
         command += [] if frames is None else ["--max-frames", str(frames)]
         result = subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=REPO_ROOT)
         if result.returncode != 0:
@@ -110,7 +135,7 @@ def cpu_model() -> str:
     return names[0] if names else platform.processor() or platform.machine()
 
 
-def result_row(config: Config, runs: list[Run]) -> dict[str, object]:
+def result_row(config: Config, parallelism: Parallelism, runs: list[Run]) -> dict[str, object]:
     summaries = [run.summary for run in runs]
     stages: dict[str, object] = {}
     for stage in STAGES:
@@ -120,6 +145,8 @@ def result_row(config: Config, runs: list[Run]) -> dict[str, object]:
         "config": config.name,
         "model": config.model or "hog",
         "input_size_px": config.input_size_px,
+        "detector_workers": parallelism.detector_workers,
+        "opencv_threads": parallelism.opencv_threads,
         "frames": summaries[0]["frames"],
         "chain_fps": spread([float(s["chain_fps"]) for s in summaries]),
         "stages_ms_per_frame": stages,
@@ -134,7 +161,8 @@ def cell(figure: dict[str, object] | None, digits: int) -> str:
 
 
 TABLE_HEADER = (
-    f"{'config':<9} {'frames':>6} {'chain frames/s':>16} " + " ".join(f"{s + ' ms':>15}" for s in STAGES)
+    f"{'config':<9} {'W':>2} {'threads':>7} {'frames':>6} {'chain frames/s':>16} "
+    + " ".join(f"{s + ' ms':>15}" for s in STAGES)
     + f" {'tracks':>6}  load (1 min) over its runs"
 )
 
@@ -143,8 +171,8 @@ def table_row(row: dict[str, object]) -> str:
     stages = " ".join(f"{cell(row['stages_ms_per_frame'][s], 2):>15}" for s in STAGES)
     loads = [load[moment][0] for load in row["load_average_per_run"] for moment in ("before", "after")]
     return (
-        f"{row['config']:<9} {row['frames']:>6} {cell(row['chain_fps'], 2):>16} {stages} {row['tracks']:>6}"
-        f"  {min(loads):.2f}–{max(loads):.2f}"
+        f"{row['config']:<9} {row['detector_workers']:>2} {row['opencv_threads']:>7} {row['frames']:>6} "
+        f"{cell(row['chain_fps'], 2):>16} {stages} {row['tracks']:>6}  {min(loads):.2f}–{max(loads):.2f}"
     )
 
 
@@ -160,28 +188,47 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--configs", nargs="+", choices=list(CONFIGS), default=list(CONFIGS), help="configurations (default: all)"
     )
+    parser.add_argument(
+        "--workers", nargs="+", type=int, default=[1, 2], help="detector workers to run each at (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--opencv-threads", nargs="+", type=int, default=[1, 2], help="OpenCV threads to run each at (default: %(default)s)"
+    )
     args = parser.parse_args(argv)
     if not args.data.is_file():
         parser.error(f"no video at {args.data}")
-    if args.repeats < 1 or (args.frames is not None and args.frames < 1):
-        parser.error("--repeats and --frames must be positive")
+    if args.repeats < 1 or (args.frames is not None and args.frames < 1) or min(args.workers + args.opencv_threads) < 1:
+        parser.error("--repeats, --frames, --workers and --opencv-threads must be positive")
+    cores = os.cpu_count() or 1
+    settings = parallelisms(args.workers, args.opencv_threads, cores)
+    if not settings:
+        parser.error(f"no --workers × --opencv-threads fits the {cores} cores")
+    print("W × threads (those within the cores): " + ", ".join(
+        f"{setting.detector_workers} × {setting.opencv_threads}" for setting in settings
+    ))
     configs = [CONFIGS[name] for name in args.configs]
     missing = [path for config in configs for path in config.missing_files(args.models)]
     if missing:
         parser.error(f"model files not found: {', '.join(map(str, missing))}")
     load_before = load_average()
-    runs: dict[str, list[Run]] = {config.name: [] for config in configs}
-    for repeat in range(args.repeats):  # round robin, so that a change of the machine's load hits every config
-        for config in configs:
+    cases = [(config, parallelism) for config in configs for parallelism in settings]
+    runs: dict[tuple[str, Parallelism], list[Run]] = {(config.name, parallelism): [] for config, parallelism in cases}
+    for repeat in range(args.repeats):  # round robin, so that a change of the machine's load hits every case
+        for config, parallelism in cases:
             before = load_average()
-            summary = perceive_summary(args.data, config, args.models, args.frames)
-            runs[config.name].append(Run(summary, before, load_average()))
-            print(f"run {repeat + 1}/{args.repeats} {config.name}: {summary['chain_fps']} frames/s", flush=True)
-    rows = [result_row(config, runs[config.name]) for config in configs]
+            summary = perceive_summary(args.data, config, parallelism, args.models, args.frames)
+            runs[config.name, parallelism].append(Run(summary, before, load_average()))
+            print(
+                f"run {repeat + 1}/{args.repeats} {config.name} W={parallelism.detector_workers} "
+                f"threads={parallelism.opencv_threads}: {summary['chain_fps']} frames/s",
+                flush=True,
+            )
+    rows = [result_row(config, parallelism, runs[config.name, parallelism]) for config, parallelism in cases]
     print("\n" + TABLE_HEADER)
     for row in rows:
         print(table_row(row))
-    goal_row = next((row for row in rows if row["config"] == GOAL_CONFIG), None)
+    goal_rows = [row for row in rows if row["config"] == GOAL_CONFIG]
+    goal_row = max(goal_rows, key=lambda row: row["chain_fps"]["mean"], default=None)  # its fastest parallelism
     report = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {
@@ -198,10 +245,14 @@ def main(argv: list[str] | None = None) -> int:
         "results": rows,
         "goal": f"{GOAL_CONFIG} at ≥ {GOAL_FPS:g} frames/s through the chain",
         "goal_met": None if goal_row is None else goal_row["chain_fps"]["mean"] >= GOAL_FPS,
+        "goal_best": None if goal_row is None else {key: goal_row[key] for key in ("detector_workers", "opencv_threads")},
     }
     load_after = report["machine"]["load_average_after"]
     print(f"load average (1, 5, 15 min): {load_before} before, {load_after} after, on {os.cpu_count()} CPUs")
-    measured = "not measured" if goal_row is None else f"{goal_row['chain_fps']['mean']:.2f} frames/s"
+    measured = "not measured" if goal_row is None else (
+        f"{goal_row['chain_fps']['mean']:.2f} frames/s at best "
+        f"(W={goal_row['detector_workers']}, threads={goal_row['opencv_threads']})"
+    )
     verdict = "" if goal_row is None else (" (met)" if report["goal_met"] else " (not met)")
     print(f"goal {report['goal']}: {measured}{verdict}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,7 @@ def perception_config(config: ClientConfig) -> PerceptionConfig:
         tracker=replace(defaults.tracker, kind=kind),
         max_frames=config.perception_max_frames,
         opencv_threads=config.perception_opencv_threads or defaults.opencv_threads,
+        detector_workers=config.perception_detector_workers or defaults.detector_workers,
     )
 
 

@@ -66,6 +66,9 @@ class ClientConfig:
     perception_opencv_threads: int | None = setting(
         None, "OpenCV's thread pool for the detector (the chain's stages have threads of their own); None: the chain's default"
     )
+    perception_detector_workers: int | None = setting(
+        None, "detectors, each with its own network, on successive frames side by side; None: the chain's default"
+    )
     perception_store_max_age_s: float = setting(
         604800.0, "dataset=perception: perceived trajectories older than this are deleted from state_dir/perception-store"
     )
@@ -111,6 +114,10 @@ class ClientConfig:
         require(
             self.perception_opencv_threads is None or self.perception_opencv_threads >= 1,
             "perception_opencv_threads must be >= 1",
+        )
+        require(
+            self.perception_detector_workers is None or self.perception_detector_workers >= 1,
+            "perception_detector_workers must be >= 1",
         )
         require(
             math.isfinite(self.perception_store_max_age_s) and self.perception_store_max_age_s > 0,

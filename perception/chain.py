@@ -26,20 +26,25 @@ fragment into many short ids, and trajectory building wants long tracks (on PETS
 raised IDF1 from 0.40 to 0.52 at equal MOTA); min_hits and the IoU threshold keep the paper's
 values.
 
-OpenCV's own thread pool, which parallelises the detector's forward pass, is sized here, in one
-place for the process, once per run (``PerceptionConfig.opencv_threads``). The detector is the
-chain's cost (PETS09 768×576, 2 cores: YOLO-Fastest-1.1 XL @608 ~310-430 ms a frame, body @416
-~45-60 ms; reading ~1-2 ms, tracking ~1-2 ms, trajectories < 0.5 ms). One OpenCV thread is the
-default because it measured best on this shared 2-core machine (load 6-7 from other jobs; chain
-frames/s, ``--tracker sort``): XL @608, 100 frames, 1 thread 3.19, 3.17, 3.08; 2 threads 2.81,
-3.00, 2.91 (before the stages overlapped, OpenCV's default of 2: 2.43, 1.96, 3.04); body @416,
-200 frames, 1 thread 16.2, 21.8; 2 threads 21.3, 20.7 (before: 17.0, 18.9). When the cores are
-contended, a second OpenCV thread mostly waits for one; and a vehicle trains while it perceives,
-so the other core is not idle either.
+The detector is the chain's cost, so the detect stage runs as ``PerceptionConfig.detector_workers``
+workers side by side on successive frames, each with a network of its own (``Detector.replica``);
+the staging hands their results on in frame order, so the tracker, and every output, is the same
+as with one detector. OpenCV's own thread pool, which parallelises one forward pass, is sized
+here, in one place for the process, once per run (``PerceptionConfig.opencv_threads``); the
+workers share it. Two workers at one thread each are the defaults because they measured best on
+this shared 2-core machine (PETS09 480×360, 200 frames, ``benchmarks/perception_speed.py``, chain
+frames/s for W workers × threads, mean ± std): YOLO-Fastest-1.1 XL @608, 5 runs at load 1.7–3.2
+(about 2 of it the runs' own), 8.64 ± 0.46 at 1 × 1, 13.62 ± 2.62 at 1 × 2, 16.49 ± 0.94 at 2 × 1;
+every configuration, 3 runs at load 1.4–8.9: XL @320 25.9, 34.1, 42.1; body @416 39.9, 49.3,
+61.0; only HOG is even (6.0, 10.0, 9.2). Two passes at one thread each run at nearly the speed of
+one alone (XL @608 120 ± 6 ms against 116 ± 6 ms a frame), while one pass split over two threads
+joins its threads at every layer. The other stages cost little: reading ~1-2 ms a frame,
+tracking ~2-3 ms, trajectories < 0.3 ms.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -67,6 +72,9 @@ from fedvru.perception.trajectories import SEGMENT_ID_STRIDE, TrajectoryConfig, 
 PERCEPTION_SORT_CONFIG = SortConfig(max_age=30, min_hits=3, iou_threshold=0.3)
 VRU_LABELS: tuple[str, ...] = (PEDESTRIAN, CYCLIST)
 DEFAULT_OPENCV_THREADS = 1  # measured best on 2 shared cores; see the module docstring
+# Two networks at one OpenCV thread each measured best on 2 cores (see the module docstring); never
+# more workers than cores, where they would only contend. More cores: unmeasured, give the workers.
+DEFAULT_DETECTOR_WORKERS = min(2, os.cpu_count() or 1)
 # A track unreported this long is taken as ended: longer than either tracker coasts (max_age 30)
 # and then needs to confirm a track again (min_hits 3). One reported again later anyway gets a new trajectory.
 TRACK_END_FRAMES = 40
@@ -81,6 +89,7 @@ class PerceptionConfig:
     classes: tuple[str, ...] = VRU_LABELS  # track labels kept, by majority vote per track
     max_frames: int | None = None  # stop after this many frames (None: the whole source)
     opencv_threads: int = DEFAULT_OPENCV_THREADS  # OpenCV's pool (DNN, resizing), for the whole process
+    detector_workers: int = DEFAULT_DETECTOR_WORKERS  # detectors working on successive frames side by side
     track_end_frames: int = TRACK_END_FRAMES  # frames unreported before a track's trajectories are built
 
     def __post_init__(self) -> None:
@@ -91,6 +100,8 @@ class PerceptionConfig:
             raise ValueError(f"max_frames must be positive, got {self.max_frames}")
         if self.opencv_threads < 1:
             raise ValueError(f"opencv_threads must be >= 1, got {self.opencv_threads}")
+        if self.detector_workers < 1:
+            raise ValueError(f"detector_workers must be >= 1, got {self.detector_workers}")
         if self.track_end_frames < 1:
             raise ValueError(f"track_end_frames must be >= 1, got {self.track_end_frames}")
 
@@ -126,10 +137,12 @@ class TrajectoryBatch:
 
 
 class StageTiming(NamedTuple):
-    """Time a stage spent working, in total and per frame through the chain."""
+    """Time a stage spent working, summed over its workers, in total and per frame through the chain:
+    the time a frame spends in the stage; with W workers the stage passes one frame per ms_per_frame / W."""
 
     busy_s: float
     ms_per_frame: float
+    workers: int
 
 
 @dataclass(frozen=True)
@@ -140,7 +153,8 @@ class ChainRun:
     camera_fps: float
     num_frames: int
     elapsed_s: float
-    stage_busy_s: dict[str, float]
+    stage_busy_s: dict[str, float]  # summed over each stage's workers
+    stage_workers: dict[str, int]
     interrupted: bool
 
     @property
@@ -151,18 +165,29 @@ class ChainRun:
     @property
     def stages(self) -> dict[str, StageTiming]:
         per_frame = 1000.0 / self.num_frames if self.num_frames else float("nan")
-        return {name: StageTiming(busy_s, busy_s * per_frame) for name, busy_s in self.stage_busy_s.items()}
+        return {
+            name: StageTiming(busy_s, busy_s * per_frame, self.stage_workers[name])
+            for name, busy_s in self.stage_busy_s.items()
+        }
 
     def describe_stages(self) -> str:
-        """``read 3.1, detect 250.4, ...``: each stage's busy ms per frame (they overlap, so they do not add up)."""
-        return ", ".join(f"{name} {timing.ms_per_frame:.1f}" for name, timing in self.stages.items())
+        """``read 3.1, detect 250.4 (2 workers), ...``: each stage's busy ms per frame, summed over its
+        workers (the stages overlap, so they do not add up)."""
+        return ", ".join(
+            f"{name} {timing.ms_per_frame:.1f}" + (f" ({timing.workers} workers)" if timing.workers > 1 else "")
+            for name, timing in self.stages.items()
+        )
 
     def timing_summary(self) -> dict[str, object]:
-        """``chain_fps`` and ``stages``: {name: {busy_s, ms_per_frame}}, as summary.json has them."""
+        """``chain_fps`` and ``stages``: {name: {busy_s, ms_per_frame, workers}}, as summary.json has them."""
         return {
             "chain_fps": round(self.frames_per_s, 2),
             "stages": {
-                name: {"busy_s": round(timing.busy_s, 3), "ms_per_frame": round(timing.ms_per_frame, 2)}
+                name: {
+                    "busy_s": round(timing.busy_s, 3),
+                    "ms_per_frame": round(timing.ms_per_frame, 2),
+                    "workers": timing.workers,
+                }
                 for name, timing in self.stages.items()
             },
         }
@@ -292,7 +317,10 @@ def run_chain(
     camera_fps = source_fps(source)
     cv2.setNumThreads(config.opencv_threads)
     trajectories = _TrajectoryStage(calibration, camera_fps, config, on_trajectories)
-    stages = [Stage("detect", _detect_stage(detector))] if detector is not None else []
+    stages: list[Stage] = []
+    if detector is not None:
+        replicas = tuple(_detect_stage(detector.replica()) for _ in range(config.detector_workers - 1))
+        stages.append(Stage("detect", _detect_stage(detector), replicas))
     stages += [Stage("track", _TrackStage(config.tracker)), Stage("trajectories", trajectories)]
     if on_frame is not None:
         stages.append(Stage("output", on_frame))
@@ -311,7 +339,7 @@ def run_chain(
         bar.close()
     elapsed_s = time.perf_counter() - start_s
     trajectories.finish()
-    return ChainRun(source.name, camera_fps, staged.items_done, elapsed_s, dict(staged.busy_s), interrupted)
+    return ChainRun(source.name, camera_fps, staged.items_done, elapsed_s, staged.busy_s, staged.workers, interrupted)
 
 
 @dataclass(frozen=True)

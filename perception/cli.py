@@ -4,8 +4,10 @@
 into ``--out``: ``tracks.csv`` (``frame,track_id,x1,y1,x2,y2,score,label``, boxes in pixels,
 label = the track's majority vote, pedestrian or cyclist), ``trajectories.txt`` (ETH/UCY layout
 ``frame trajectory_id x y`` at 2.5 Hz, frame = 10 × the 0.4 s step), ``summary.json`` (counts,
-units, ``chain_fps`` and per stage ``stages.<read|detect|track|trajectories|output>.busy_s`` and
-``.ms_per_frame``) and the annotated preview (``preview.mp4`` or ``preview/NNNNNN.png``).
+units, ``chain_fps`` and per stage ``stages.<read|detect|track|trajectories|output>.busy_s``,
+``.ms_per_frame`` and ``.workers``: busy time is summed over a stage's workers, so ``ms_per_frame``
+is the time one frame spends in the stage, which passes a frame every ``ms_per_frame / workers``)
+and the annotated preview (``preview.mp4`` or ``preview/NNNNNN.png``).
 The ETH/UCY layout has no header, so the units are stated in summary.json and on stdout:
 metres with ``--homography`` or ``--metres-per-pixel``, image pixels otherwise.
 
@@ -24,7 +26,7 @@ from pathlib import Path
 from typing import get_args
 
 from fedvru.perception.calibration import load_calibration
-from fedvru.perception.chain import DEFAULT_OPENCV_THREADS, VRU_LABELS, PerceptionConfig
+from fedvru.perception.chain import DEFAULT_DETECTOR_WORKERS, DEFAULT_OPENCV_THREADS, VRU_LABELS, PerceptionConfig
 from fedvru.perception.detection import Backend, DetectorSpec
 from fedvru.perception.emulation import EmulatorConfig
 from fedvru.perception.inputs import detector_spec, open_source
@@ -93,8 +95,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--opencv-threads",
         type=int,
         default=DEFAULT_OPENCV_THREADS,
-        help="OpenCV's thread pool (the detector's forward pass); the chain's stages run in threads of their own "
-        "(default: %(default)s)",
+        help="OpenCV's thread pool (the detector's forward pass), shared by the detector workers; the chain's stages "
+        "run in threads of their own (default: %(default)s)",
+    )
+    run.add_argument(
+        "--detector-workers",
+        type=int,
+        default=DEFAULT_DETECTOR_WORKERS,
+        metavar="W",
+        help="detectors, each with its own network, working on successive frames side by side; the tracker still "
+        "sees every frame in order. Keep W × --opencv-threads within the cores (default: %(default)s)",
     )
 
     add_tracker_arguments(parser.add_argument_group("tracker"), PerceptionConfig().tracker)
@@ -132,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         classes=tuple(args.classes),
         max_frames=args.max_frames,
         opencv_threads=args.opencv_threads,
+        detector_workers=args.detector_workers,
     )
     spec = detector_spec(
         args.model, args.weights, args.detector, args.input_size_px, args.confidence, args.backend,

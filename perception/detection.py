@@ -20,7 +20,9 @@ tracking (``fedvru.perception.sort``) and trajectory building never see which ne
   shrinks, so by default the frame is upscaled for people down to 38 px. Its scores are SVM
   margins, not probabilities: the confidence threshold applies to the margin.
 
-No detector sets OpenCV's thread count: the chain decides it for all its stages at once.
+No detector sets OpenCV's thread count: the chain decides it for all its stages at once. A
+detector's network is not safe to share between threads (``cv2.dnn.Net`` keeps its input and
+buffers in itself), so a chain with several detector workers gives each a ``replica()``.
 
 All three share one post-processing: best class per box, confidence > τ (0.4 by default,
 strict like Ultralytics), only the kept classes, class-aware greedy NMS, boxes mapped back to
@@ -34,7 +36,7 @@ import errno
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Literal, Protocol, Self
 
 import cv2
 import numpy as np
@@ -120,6 +122,10 @@ class Detections:
 class Detector(Protocol):
     def detect(self, frame_bgr: np.ndarray) -> Detections:
         """Detections of the kept classes in one H×W×3 uint8 BGR frame."""
+        ...
+
+    def replica(self) -> Detector:
+        """An equal detector with a network of its own, for another thread (a network is not thread-safe)."""
         ...
 
 
@@ -302,6 +308,17 @@ def check_yolo11_output(shape: tuple[int, ...], input_size_px: int, path: Path) 
     return shape[1] - 4
 
 
+class _BuiltFromSpec:
+    """A detector that its spec alone builds, so that a replica is the spec built again."""
+
+    def __init__(self, spec: DetectorSpec) -> None:
+        self.spec = spec
+
+    def replica(self) -> Self:
+        """The same model loaded again, its network its own: for a detector worker of its own thread."""
+        return type(self)(self.spec)
+
+
 OnnxRunner = Callable[[np.ndarray], np.ndarray]
 
 
@@ -353,12 +370,12 @@ def _onnxruntime_runner(path: Path, input_size_px: int) -> OnnxRunner:
     return run
 
 
-class YoloOnnxDetector:
+class YoloOnnxDetector(_BuiltFromSpec):
     """An Ultralytics YOLO11 detection export on OpenCV DNN or onnxruntime."""
 
     def __init__(self, spec: DetectorSpec) -> None:
         path = _existing(spec.model_path, "YOLO ONNX model")
-        self.spec = spec
+        super().__init__(spec)
         self.input_size_px = spec.input_size_px or YOLO11_INPUT_SIZE_PX
         if spec.backend == "onnxruntime":
             self._run = _onnxruntime_runner(path, self.input_size_px)
@@ -406,13 +423,13 @@ def _darknet_weight_count(weights_path: Path) -> int:
     return (weights_path.stat().st_size - header_bytes) // 4
 
 
-class DarknetDetector:
+class DarknetDetector(_BuiltFromSpec):
     """A Darknet YOLO (cfg + weights) on OpenCV DNN."""
 
     def __init__(self, spec: DetectorSpec) -> None:
         cfg_path = _existing(spec.config_path, "Darknet cfg")
         weights_path = _existing(spec.model_path, "Darknet weights")
-        self.spec = spec
+        super().__init__(spec)
         cfg_width, cfg_height = darknet_input_size(cfg_path)
         self.input_width_px = spec.input_size_px or cfg_width
         self.input_height_px = spec.input_size_px or cfg_height
@@ -448,7 +465,7 @@ class DarknetDetector:
         return postprocess(boxes, rows[:, 5:], geometry, self.spec)
 
 
-class HogPeopleDetector:
+class HogPeopleDetector(_BuiltFromSpec):
     """OpenCV's default HOG + linear SVM people detector, needing no model file.
 
     Its defaults were chosen on the PETS09 video (480×360, people 37–96 px), scoring every other
@@ -463,7 +480,7 @@ class HogPeopleDetector:
     """
 
     def __init__(self, spec: DetectorSpec) -> None:
-        self.spec = spec
+        super().__init__(spec)
         self._hog = cv2.HOGDescriptor()
         self._hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
 

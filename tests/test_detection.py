@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import threading
 from pathlib import Path
 
 import cv2
@@ -449,6 +450,44 @@ def test_darknet_finds_the_walkers_of_pets09(
         assert_walkers(detections, frame, minimum=3)
         overlaps = iou_matrix(detections.boxes_xyxy, detections.boxes_xyxy)[np.triu_indices(len(detections), 1)]
         assert (overlaps <= 0.45).all(), "Darknet's NMS default (0.45) leaves no duplicate walker"
+
+
+def same_detections(left: Detections, right: Detections) -> bool:
+    fields = ("boxes_xyxy", "scores", "class_ids")
+    return all(np.array_equal(getattr(left, field), getattr(right, field)) for field in fields)
+
+
+@pytest.mark.parametrize("backend", [*BACKENDS, "hog"])
+def test_a_replica_detects_the_same_and_shares_no_network(tmp_path: Path, backend: str) -> None:
+    """A chain's detector workers each get a replica: a cv2.dnn.Net (or a session) must not be shared."""
+    model = write_yolo11_model(tmp_path / "m.onnx", [[320, 320, 64, 128]], [scores_for(COCO_PERSON, 0.9)])
+    spec = DetectorSpec("hog") if backend == "hog" else DetectorSpec("onnx", model_path=model, backend=backend)
+    detector = load_detector(spec)
+    replica = detector.replica()
+    assert type(replica) is type(detector) and replica.spec == spec
+    plain = (int, float, str, DetectorSpec)
+    shared = [name for name, value in vars(detector).items() if value is vars(replica)[name] and not isinstance(value, plain)]
+    assert shared == []
+    frame = grey_frame(360, 480)
+    assert same_detections(replica.detect(frame), detector.detect(frame))
+
+
+def test_darknet_replicas_in_two_threads_at_once_detect_as_one_alone(pets09_frames: dict[int, np.ndarray]) -> None:
+    cfg, weights = yolo_fastest("yolo-fastest-1.1_body")
+    detector = load_detector(DetectorSpec("darknet", model_path=weights, config_path=cfg))
+    frames = list(pets09_frames.values()) * 4
+    alone = [detector.detect(frame) for frame in frames]
+    replicas = [detector, detector.replica()]
+    together: list[list[Detections]] = [[], []]
+    threads = [
+        threading.Thread(target=lambda index=index: together[index].extend(replicas[index].detect(f) for f in frames))
+        for index in range(2)
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert all(same_detections(a, b) for run in together for a, b in zip(alone, run, strict=True))
 
 
 def test_hog_finds_people_on_pets09_at_its_defaults(pets09_frames: dict[int, np.ndarray]) -> None:

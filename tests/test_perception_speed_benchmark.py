@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,10 +24,13 @@ def test_perception_speed_runs_the_chain_per_configuration(tmp_path: Path) -> No
         pytest.skip(f"YOLO-Fastest models not found under {models} (set FEDVRU_MODELS)")
     command = [sys.executable, str(REPO_ROOT / "benchmarks" / "perception_speed.py"), "--data", str(video)]
     command += ["--models", str(models), "--frames", "3", "--repeats", "2", "--configs", "body-320", "hog"]
+    command += ["--workers", "1", "2", "--opencv-threads", "1", str(2 * (os.cpu_count() or 1))]  # the last fits no machine
     result = subprocess.run(command + ["--out", str(tmp_path)], capture_output=True, text=True, timeout=290)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((tmp_path / "perception_speed.json").read_text())
-    assert [row["config"] for row in report["results"]] == ["body-320", "hog"]
+    workers = [w for w in (1, 2) if w <= (os.cpu_count() or 1)]
+    cases = [(row["config"], row["detector_workers"], row["opencv_threads"]) for row in report["results"]]
+    assert cases == [(config, w, 1) for config in ("body-320", "hog") for w in workers]
     for row in report["results"]:
         assert row["frames"] == 3 and len(row["chain_fps"]["runs"]) == 2 and row["chain_fps"]["mean"] > 0
         assert len(row["load_average_per_run"]) == 2

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import threading
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,7 +26,7 @@ from fedvru.common.data.windows import SEQ_LEN
 from fedvru.perception.detection import COCO_BICYCLE, COCO_PERSON, CYCLIST, PEDESTRIAN, Detections
 from fedvru.perception.emulation import EmulatorConfig, emulate_from_boxes
 from fedvru.perception.calibration import PIXELS, load_calibration
-from fedvru.perception.chain import PerceptionConfig, run_perception
+from fedvru.perception.chain import DEFAULT_DETECTOR_WORKERS, PerceptionConfig, run_perception
 from fedvru.perception.inputs import detector_spec
 from fedvru.perception.outputs import TRACKS_CSV_HEADER
 from fedvru.perception.providers import ContinuousPerceptionProvider
@@ -35,6 +37,7 @@ PETS09_VIDEO = datasets_root() / "pets09_vtest" / "vtest.avi"
 YOLO_FASTEST = models_root() / "yolo-fastest-1.1"
 PETS09_FRAMES = 120  # 12 s at 10 frames/s: long enough for windows (8 s), short enough for a ~10 s test
 IMAGE_FRAMES = 12
+WORKERS_FRAMES = 40
 TOP_DOWN_40_PX_PER_M = np.array([[0.025, 0.0, 0.0], [0.0, 0.025, 0.0], [0.0, 0.0, 1.0]])
 
 
@@ -76,6 +79,7 @@ def test_perceive_on_the_pets09_video_writes_tracks_trajectories_and_preview(pet
     assert summary["units"] == "pixels" and summary["frames"] == PETS09_FRAMES and summary["windows"] > 0
     stages = summary["stages"]
     assert set(stages) == {"read", "detect", "track", "trajectories", "output"} and summary["chain_fps"] > 0
+    assert stages["detect"]["workers"] == DEFAULT_DETECTOR_WORKERS and stages["track"]["workers"] == 1
     assert max(stages, key=lambda name: stages[name]["ms_per_frame"]) == "detect"  # the cost the other stages overlap
     assert stages["detect"]["busy_s"] == pytest.approx(stages["detect"]["ms_per_frame"] * PETS09_FRAMES / 1000, rel=0.01)
     # Measured with YOLO-Fastest-1.1-XL and opencv-python-headless 4.14 on these 120 frames: 16 tracks,
@@ -110,6 +114,72 @@ def test_image_folder_gives_the_same_tracks_as_the_video(pets09_run: Path, tmp_p
     assert [{**row, "label": ""} for row in from_images] == [{**row, "label": ""} for row in from_video]
     assert sorted(path.name for path in (out / "preview").iterdir())[0] == "000001.png"
     assert len(list((out / "preview").iterdir())) == IMAGE_FRAMES
+
+
+def test_detector_workers_give_the_tracks_of_one_detector(tmp_path: Path) -> None:
+    """Frames dealt to several detectors are put back in order before tracking: the same files as one detector."""
+    flags = darknet_flags()
+    outputs = {}
+    for workers in (1, 3):
+        out = tmp_path / f"workers-{workers}"
+        argv = ["perceive", "--video", str(PETS09_VIDEO), *flags, "--max-frames", str(WORKERS_FRAMES), "--out", str(out)]
+        assert main([*argv, "--preview", "none", "--detector-workers", str(workers), "--no-progress"]) == 0
+        assert json.loads((out / "summary.json").read_text())["stages"]["detect"]["workers"] == workers
+        outputs[workers] = [(out / name).read_text() for name in ("tracks.csv", "trajectories.txt")]
+    assert outputs[1][0].count("\n") > WORKERS_FRAMES  # a few walkers a frame
+    assert outputs[3] == outputs[1]
+
+
+class BlobDetector:
+    """Person boxes around the bright blobs of a synthetic frame, slower on some frames than others so
+    that detector workers finish out of order; each replica records the threads it ran in."""
+
+    def __init__(self) -> None:
+        self.threads: set[int] = set()
+        self.replicas: list[BlobDetector] = []
+
+    def detect(self, frame_bgr: np.ndarray) -> Detections:
+        self.threads.add(threading.get_ident())
+        time.sleep(0.01 * int(frame_bgr[0, 0, 0]))
+        count, _, stats, _ = cv2.connectedComponentsWithStats((frame_bgr[:, :, 1] > 0).astype(np.uint8))
+        x, y, width, height = stats[1:, :4].T.astype(np.float64)
+        return Detections(np.column_stack((x, y, x + width, y + height)), np.full(count - 1, 0.9), np.zeros(count - 1))
+
+    def replica(self) -> BlobDetector:
+        made = BlobDetector()
+        self.replicas.append(made)
+        return made
+
+
+class WalkerVideo:
+    """Synthetic frames: three walkers, bright rectangles, crossing a dark picture."""
+
+    name, fps, frame_count, live = "walkers", 10.0, 80, False
+
+    def frames(self) -> Iterator[SourceFrame]:
+        for frame in range(1, self.frame_count + 1):
+            image = np.zeros((240, 400, 3), np.uint8)
+            image[0, 0, 0] = frame % 3  # the detector's delay: 0, 10 or 20 ms
+            for walker in range(3):
+                x, y = 10 + 2 * frame + 90 * walker, 30 + 70 * walker
+                image[y : y + 50, x : x + 20, 1] = 255
+            yield SourceFrame(frame, image_bgr=image)
+
+
+def test_detector_workers_on_synthetic_frames_track_as_one_detector() -> None:
+    results, detectors = {}, {}
+    for workers in (1, 3):
+        detectors[workers] = BlobDetector()
+        config = PerceptionConfig(detector_workers=workers)
+        results[workers] = run_perception(WalkerVideo(), PIXELS, config, detectors[workers], progress=False)
+    one, three = results[1], results[3]
+    assert len(one.labels_by_track) == 3 and len(one.boxes) > 200
+    assert three.boxes == one.boxes and three.labels_by_track == one.labels_by_track
+    np.testing.assert_array_equal(three.trajectory_rows, one.trajectory_rows)
+    workers = [detectors[3], *detectors[3].replicas]
+    assert len(workers) == 3 and all(len(worker.threads) == 1 for worker in workers)  # one network, one thread
+    assert len(set().union(*(worker.threads for worker in workers))) == 3
+    assert three.run.stages["detect"].workers == 3 and one.run.stages["detect"].workers == 1
 
 
 def test_mot_replay_with_a_fitted_homography_lands_on_the_world_truth(
@@ -213,9 +283,12 @@ def test_client_refuses_uncalibrated_perception_and_lets_a_camera_run() -> None:
     assert load_config(ClientConfig, environ={}, flag_values=camera).perception_max_frames is None  # runs as long as the client
     chosen = load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "sort"})
     assert perception_config(chosen).tracker.kind == "sort"
+    assert perception_config(chosen).detector_workers == PerceptionConfig().detector_workers  # None: the chain's default
+    workers = load_config(ClientConfig, environ={}, flag_values={**camera, "perception_detector_workers": "1"})
+    assert perception_config(workers).detector_workers == 1
     with pytest.raises(ConfigError, match="'perception_tracker' is 'nope'; choose one of ocbyte, sort"):
         load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "nope"})
-    for name, value in (("perception_store_max_bytes", "0"), ("perception_store_max_age_s", "-1")):
+    for name, value in (("perception_store_max_bytes", "0"), ("perception_store_max_age_s", "-1"), ("perception_detector_workers", "0")):
         with pytest.raises(ConfigError, match=name):
             load_config(ClientConfig, environ={}, flag_values={**camera, name: value})
 
