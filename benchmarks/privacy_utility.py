@@ -4,14 +4,16 @@ Why: a privacy budget is only worth its utility cost, and that cost depends on h
 vehicles share each round's noise (the noise on the mean falls as z·C/(q·N)). Each federation
 runs through the one round driver in memory (``fedvru simulate --in-memory``'s code path: the
 same server, store, strategy and DP aggregator as over gRPC), once per noise multiplier z and
-seed; the fleet (its shards' windows, from ``--data-seed``) is built once and takes part in every
-federation.
+seed; the fleet (its shards' windows, from ``--data-seed``) is built once, timed, and takes part
+in every federation. A synthetic fleet's vehicles share simulated scenes, ``--vehicles-per-scene``
+to a scene, each holding the pedestrians dealt to it: a fleet of thousands costs one simulation
+per scene instead of one per vehicle.
 z = 0 is DP off (plain FedAvg, example-weighted); every z > 0 is DP-FedAvg with Poisson
 sampling at rate ``--fraction-fit``, clip norm ``--clip-norm`` and the RDP accountant. The
 utility is the federated evaluation after the last round over every vehicle's test windows.
 
-    python benchmarks/privacy_utility.py [--vehicles 500] [--rounds 10] [--noise-multipliers 0 0.5 1 2]
-        [--seeds 0 1 2] [--data ETH/UCY folder] [--out DIR] [--quick]
+    python benchmarks/privacy_utility.py [--vehicles 500] [--vehicles-per-scene 1] [--rounds 10]
+        [--noise-multipliers 0 0.5 1 2] [--seeds 0 1 2] [--data ETH/UCY folder] [--out DIR] [--quick]
 
 Prints the table (mean ± std over seeds) and writes ``privacy_utility[_<name>].json`` and a plot
 of ADE against ε beside it.
@@ -36,17 +38,14 @@ from matplotlib.ticker import NullFormatter, ScalarFormatter
 
 from fedvru.common.data.datasets import (
     DEFAULT_DURATION_S,
+    DealtRecordings,
     EmptyShardError,
     LabelledRows,
-    SceneRows,
-    SplitsOnceProvider,
-    WindowSplits,
-    deal_tracks,
-    split_scene_by_time,
-    synthetic_shard,
-    windows_of_splits,
+    PedestrianShare,
+    synthetic_scene_shares,
 )
 from fedvru.common.data.ethucy import ethucy_files, read_ethucy_file
+from fedvru.common.models.registry import build_model
 from fedvru.server.config import ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.simulation import SimulationPlan, server_settings
@@ -68,15 +67,16 @@ class Run:
     rounds: int
 
 
-def _plan(args: argparse.Namespace, seed: int, out_dir: Path) -> SimulationPlan:
+def _plan(args: argparse.Namespace, vehicles: int, seed: int, out_dir: Path) -> SimulationPlan:
     return SimulationPlan(
-        clients=args.vehicles, rounds=args.rounds, out_dir=out_dir, data=None, dataset="ethucy", seed=seed,
+        clients=vehicles, rounds=args.rounds, out_dir=out_dir, data=None, dataset="ethucy", seed=seed,
         strategy="fedavg", proximal_mu=0.0, trim_fraction=0.1, krum_byzantine=1, krum_select=1,
         fraction_fit=args.fraction_fit, round_timeout_s=args.round_timeout_s, local_epochs=args.local_epochs,
         update_encoding="raw", max_slowdown=1.0, dropout_probability=0.0, eval_every=args.rounds,
         perceive_shards=False,
         optimisation={
             "model": args.model, "model_hparams_json": args.model_hparams_json, "learning_rate": args.learning_rate,
+            "batch_size": args.batch_size,
             "server_learning_rate": args.server_learning_rate, "server_momentum": args.server_momentum,
         },
     )
@@ -88,68 +88,51 @@ def _privacy(args: argparse.Namespace, noise_multiplier: float) -> dict[str, obj
     return {"dp_noise_multiplier": noise_multiplier, "dp_clip_norm": args.clip_norm, "dp_delta": args.delta}
 
 
-@functools.cache
-def _ethucy_recordings(folder: Path) -> tuple[LabelledRows, ...]:
-    return tuple(LabelledRows(path.stem, read_ethucy_file(path), None) for path in ethucy_files(folder))
+def _ethucy_recordings(folder: Path) -> list[LabelledRows]:
+    return [LabelledRows(path.stem, read_ethucy_file(path), None) for path in ethucy_files(folder)]
 
 
-@dataclass(frozen=True)
-class EthUcyPedestrianShare(SplitsOnceProvider):
-    """One vehicle's share of every ETH/UCY recording's pedestrians, each part cut by time into train and test.
-
-    A fleet of hundreds cannot cut eight recordings into time ranges (a hundredth of a scene
-    holds no 8 + 12 step window); dealt by pedestrian (``deal_tracks``), every vehicle sees some
-    of every scene's people, and tests on the last part of its recordings' time like the time split.
-    """
-
-    folder: Path
-    index: int
-    vehicles: int
-
-    @property
-    def domain(self) -> str:
-        return "eth_ucy"
-
-    def _compute_splits(self) -> WindowSplits:
-        shares = [deal_tracks(recording, [1] * self.vehicles)[self.index] for recording in _ethucy_recordings(self.folder)]
-        halves = [split_scene_by_time(SceneRows(share.scene, share.rows)) for share in shares]
-        description = f"pedestrian share {self.index} of {self.vehicles} of {self.folder}"
-        return windows_of_splits(([train for train, _ in halves], [test for _, test in halves]), description)
+def ethucy_shares(folder: Path, vehicles: int) -> list[PedestrianShare]:
+    """``vehicles`` vehicles sharing every recording of ``folder``, dealt by pedestrian: a fleet of hundreds cannot
+    cut eight recordings into time ranges."""
+    recordings = DealtRecordings(str(folder), functools.partial(_ethucy_recordings, folder), vehicles)
+    return [PedestrianShare("eth_ucy", recordings, index) for index in range(vehicles)]
 
 
-def synthetic_fleet(vehicles: int, data_seed: int, scene_duration_s: float) -> list[VirtualVehicle]:
-    """The synthetic fleet of ``fedvru simulate`` (``synthetic_shard``: one domain and seed per vehicle), each
-    vehicle's scene ``scene_duration_s`` long."""
-    return [
-        VirtualVehicle(f"vehicle-{index}", synthetic_shard(index, vehicles, data_seed, scene_duration_s))
-        for index in range(vehicles)
-    ]
-
-
-def ethucy_fleet(folder: Path, vehicles: int) -> list[VirtualVehicle]:
-    """``vehicles`` vehicles sharing the recordings of ``folder``; a vehicle whose share holds no train or test
-    window (too few pedestrians present for 20 steps) is left out, and the count is said."""
+def build_fleet(shares: Sequence[PedestrianShare], source: str) -> tuple[list[VirtualVehicle], float]:
+    """The vehicles whose share holds train and test windows, and the seconds their windows took (every scene is read
+    or simulated here, so the federations time training only); a share without (too few pedestrians present for 20
+    steps) is left out, and the count is said."""
+    start_s = time.perf_counter()
     fleet = []
-    for index in range(vehicles):
-        share = EthUcyPedestrianShare(folder, index, vehicles)
+    for index, share in enumerate(shares):
         try:
             share.train_windows()
         except EmptyShardError:
             continue
         fleet.append(VirtualVehicle(f"vehicle-{index}", share))
-    sys.stdout.write(f"{len(fleet)} of {vehicles} vehicles hold train and test windows of {folder}\n")
-    return fleet
+    build_s = time.perf_counter() - start_s
+    sys.stdout.write(f"{len(fleet)} of {len(shares)} vehicles hold train and test windows of {source} ({build_s:.1f} s)\n")
+    sys.stdout.flush()
+    return fleet, build_s
 
 
-def run_grid(args: argparse.Namespace, runs_log: Path) -> list[Run]:
-    """Every (seed, z) federation on one fleet: the shards come from ``--data-seed``, built once; a seed sets the
+def grid_fleet(args: argparse.Namespace) -> tuple[list[VirtualVehicle], float]:
+    """The fleet every federation of the grid shares: ``--data``'s pedestrians or synthetic scenes', dealt."""
+    if args.data:
+        return build_fleet(ethucy_shares(args.data, args.vehicles), str(args.data))
+    shares = synthetic_scene_shares(args.vehicles, args.vehicles_per_scene, args.data_seed, args.scene_duration_s)
+    return build_fleet(shares, "synthetic crowds")
+
+
+def run_grid(args: argparse.Namespace, fleet: Sequence[VirtualVehicle], runs_log: Path) -> list[Run]:
+    """Every (seed, z) federation on one fleet (its shards from ``--data-seed``, built once); a seed sets the
     model's initialisation, the sampling and the vehicles' batch order. Each run is appended to ``runs_log``
     (JSON lines) as it ends, so an interrupted grid keeps what it measured."""
     runs = []
     with tempfile.TemporaryDirectory(prefix="fedvru-privacy-utility-") as scratch:
-        fleet = ethucy_fleet(args.data, args.vehicles) if args.data else synthetic_fleet(args.vehicles, args.data_seed, args.scene_duration_s)
         for seed in args.seeds:
-            base = _plan(args, seed, Path(scratch))
+            base = _plan(args, len(fleet), seed, Path(scratch))
             vehicles = [replace(vehicle, train_seed=seed * 1000 + index) for index, vehicle in enumerate(fleet)]
             for noise_multiplier in args.noise_multipliers:
                 plan = replace(base, privacy=_privacy(args, noise_multiplier))
@@ -234,13 +217,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds of model, sampling and batches")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the fleet's shards, the same for every run")
     parser.add_argument("--scene-duration-s", type=float, default=DEFAULT_DURATION_S,
-                        help=f"synthetic fleet: seconds of crowd each vehicle saw (default: {DEFAULT_DURATION_S:g})")
+                        help=f"synthetic fleet: seconds of each simulated scene (default: {DEFAULT_DURATION_S:g})")
+    parser.add_argument("--vehicles-per-scene", type=int, default=1,
+                        help="synthetic fleet: vehicles sharing each simulated scene, its pedestrians dealt among them "
+                             "(default: 1: every vehicle sees a whole crowd of its own)")
     parser.add_argument("--data", type=Path, default=None,
                         help="folder of ETH/UCY-format recordings (e.g. eth_ucy/raw/all_data), its pedestrians dealt among the "
                              "vehicles (default: synthetic crowds)")
     parser.add_argument("--model", default="lstm-ed", help="registry name of the model (default: lstm-ed)")
     parser.add_argument("--model-hparams-json", default="{}", help="model hyper-parameters (default: {})")
     parser.add_argument("--learning-rate", type=float, default=ServerConfig.learning_rate, help="client learning rate")
+    parser.add_argument("--batch-size", type=int, default=ServerConfig.batch_size, help="windows per local training batch")
     parser.add_argument("--server-learning-rate", type=float, default=ServerConfig.server_learning_rate)
     parser.add_argument("--server-momentum", type=float, default=ServerConfig.server_momentum)
     parser.add_argument("--local-epochs", type=int, default=1)
@@ -249,19 +236,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1: small models, a shared machine)")
     parser.add_argument("--name", default="", help="suffix of the result files, e.g. ethucy")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default: benchmarks/results)")
-    parser.add_argument("--quick", action="store_true", help="smoke test: 20 vehicles, 2 rounds, z 0 and 1, one seed")
+    parser.add_argument("--quick", action="store_true", help="smoke test: 20 vehicles (5 a scene), 2 rounds, z 0 and 1, one seed")
     parser.add_argument("--from-runs", type=Path, metavar="RUNS_JSONL",
                         help="summarise the runs an earlier (e.g. interrupted) grid logged instead of running; the other "
                              "flags must be that grid's")
     args = parser.parse_args(argv)
     if args.quick:
-        args.vehicles, args.rounds, args.noise_multipliers, args.seeds = 20, 2, [0.0, 1.0], [0]
+        args.vehicles, args.vehicles_per_scene, args.rounds, args.noise_multipliers, args.seeds = 20, 5, 2, [0.0, 1.0], [0]
     if 0.0 not in args.noise_multipliers:
         args.noise_multipliers = [0.0, *args.noise_multipliers]  # the non-private reference runs in the same benchmark
     torch.set_num_threads(max(1, args.threads))
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "privacy_utility" + (f"_{args.name}" if args.name else "")
+    fleet_vehicles: int | None = None  # the fleet's size and build time: not measured when summarising --from-runs
+    build_s: float | None = None
     if args.from_runs is not None:
         runs = [Run(**json.loads(line)) for line in args.from_runs.read_text().splitlines() if line.strip()]
         args.seeds = sorted({run.seed for run in runs})
@@ -271,13 +260,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs_log = args.out / f"{stem}_runs.jsonl"
         runs_log.unlink(missing_ok=True)
         start_s = time.perf_counter()
-        runs = run_grid(args, runs_log)
+        fleet, build_s = grid_fleet(args)
+        fleet_vehicles = len(fleet)
+        runs = run_grid(args, fleet, runs_log)
         wall_s = time.perf_counter() - start_s
     rows = summarise(runs, args.noise_multipliers)
+    parameters = sum(tensor.numel() for tensor in build_model(args.model, json.loads(args.model_hparams_json)).parameters())
     dataset = f"ETH/UCY {args.data.name}" if args.data else "synthetic crowds"
+    sharing = "" if args.data else f" ({args.vehicles_per_scene} a scene of {args.scene_duration_s:g} s)"
+    built = "" if build_s is None else f", fleet built in {build_s:.1f} s"
     sys.stdout.write(
-        f"\n{dataset}, {args.vehicles} vehicles, q = {args.fraction_fit:g}, {args.rounds} rounds, C = {args.clip_norm:g}, "
-        f"δ = {args.delta:g}, {len(args.seeds)} seed(s), {wall_s / 60:.1f} min\n"
+        f"\n{dataset}, {args.vehicles} vehicles{sharing}, q = {args.fraction_fit:g}, {args.rounds} rounds, "
+        f"{args.model} of {parameters} parameters, C = {args.clip_norm:g}, δ = {args.delta:g}, {len(args.seeds)} seed(s), "
+        f"{wall_s / 60:.1f} min{built}\n"
         "| z | ε | ADE m | FDE m | ADE / non-private |\n|---|---|---|---|---|\n"
     )
     for row in rows:
@@ -296,9 +291,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         + "\n"
     )
     result = {
-        "dataset": dataset, "vehicles": args.vehicles, "fraction_fit": args.fraction_fit, "rounds": args.rounds,
+        "dataset": dataset, "vehicles": args.vehicles, "fleet_vehicles": fleet_vehicles, "fleet_build_s": build_s,
+        "vehicles_per_scene": None if args.data else args.vehicles_per_scene,
+        "scene_duration_s": None if args.data else args.scene_duration_s, "local_epochs": args.local_epochs,
+        "fraction_fit": args.fraction_fit, "rounds": args.rounds,
         "clip_norm": args.clip_norm, "delta": args.delta, "model": args.model, "model_hparams": json.loads(args.model_hparams_json),
-        "learning_rate": args.learning_rate, "server_learning_rate": args.server_learning_rate,
+        "model_parameters": parameters,
+        "learning_rate": args.learning_rate, "batch_size": args.batch_size, "server_learning_rate": args.server_learning_rate,
         "server_momentum": args.server_momentum, "seeds": args.seeds, "data_seed": args.data_seed, "wall_s": wall_s, "machine": machine,
         "rows": rows, "runs": [run.__dict__ for run in runs], "command": " ".join(sys.argv),
     }

@@ -9,7 +9,8 @@ journaling and evaluation included.
 
 A waiting virtual vehicle is a subscription, not a thread: when the driver publishes a task for
 it, the vehicle is queued for one of a few worker threads, which is what lets thousands of
-virtual vehicles take part on one machine.
+virtual vehicles take part on one machine. Nothing runs per vehicle but its own tasks: a
+subscription counts as a held pull, alive without heartbeats (``FleetRegistry.hold``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from fedvru.client.agent import CLIENT_ID_FILE, VehicleAgent
 from fedvru.client.config import ClientConfig
 from fedvru.client.connection import ServerRefused
 from fedvru.common.data.datasets import DatasetProvider
-from fedvru.common.files import atomic_write
 from fedvru.proto import federation_pb2
 from fedvru.server.app import create_service, initial_model_state
 from fedvru.server.config import ServerConfig
@@ -124,7 +124,8 @@ class InMemoryFleet:
         for vehicle in vehicles:
             vehicle_dir = state_dir / vehicle.vehicle_id
             vehicle_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write(vehicle_dir / CLIENT_ID_FILE, vehicle.vehicle_id.encode())  # stable ids: reproducible sampling
+            # stable ids: reproducible sampling (a plain write: a scratch file needs no fsyncs)
+            (vehicle_dir / CLIENT_ID_FILE).write_text(vehicle.vehicle_id)
             config = ClientConfig(
                 insecure=True, state_dir=vehicle_dir, train_seed=vehicle.train_seed, slowdown=vehicle.slowdown,
                 dropout_probability=vehicle.dropout_probability,
@@ -134,7 +135,6 @@ class InMemoryFleet:
         self._workers = [
             threading.Thread(target=self._work, name=f"fedvru-virtual-{index}", daemon=True) for index in range(max(1, workers))
         ]
-        self._heartbeats = threading.Thread(target=self._beat, name="fedvru-virtual-heartbeats", daemon=True)
 
     def start(self) -> None:
         for agent in self._agents:
@@ -142,7 +142,6 @@ class InMemoryFleet:
             self._service.subscribe(agent.client_id, lambda agent=agent: self._ready.put(agent))
         for worker in self._workers:
             worker.start()
-        self._heartbeats.start()
 
     def _work(self) -> None:
         while (agent := self._ready.get()) is not None:
@@ -151,17 +150,11 @@ class InMemoryFleet:
             except ServerRefused as refusal:  # a refusal of the vehicle itself: it leaves the fleet
                 log.warning("virtual vehicle %s refused: %s", agent.client_id, refusal)
 
-    def _beat(self) -> None:
-        interval_s = self._service.config.heartbeat_interval_s / 2
-        while not self._stop.wait(interval_s):
-            for agent in self._agents:
-                self._service.heartbeat(agent.client_id)
-
     def stop(self) -> None:
         self._stop.set()
         for _ in self._workers:
             self._ready.put(None)
-        for thread in (*self._workers, self._heartbeats):
+        for thread in self._workers:
             thread.join()
 
 

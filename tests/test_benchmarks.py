@@ -83,6 +83,7 @@ def test_privacy_utility_runs_the_non_private_reference_and_dp_beside_it(tmp_pat
     off, on = report["rows"]
     assert (off["noise_multiplier"], off["epsilon"], off["ade_ratio_to_non_private"]) == (0.0, None, 1.0)
     assert on["noise_multiplier"] == 1.0 and 0 < on["epsilon"] < 10 and on["ade_m"] > 0
+    assert report["vehicles_per_scene"] == 5 and 0 < report["fleet_vehicles"] <= 20 and report["fleet_build_s"] > 0
     assert (tmp_path / "privacy_utility.png").stat().st_size > 0
     logged = (tmp_path / "privacy_utility_runs.jsonl").read_text().splitlines()
     assert len(logged) == 2  # every run logged as it ended

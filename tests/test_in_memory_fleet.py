@@ -102,6 +102,12 @@ def test_hundreds_of_virtual_vehicles_with_partial_participation(tmp_path: Path)
     assert [(entry["selected"], entry["completed"]) for entry in run.history] == [(30, 30), (30, 30)]
 
 
+def test_waiting_virtual_vehicles_stay_connected_without_heartbeats(tmp_path: Path) -> None:
+    # offline after 2 x 0.05 s of silence: rounds far longer than that need every vehicle connected throughout
+    run = run_in_memory(_config(num_rounds=2, heartbeat_interval_s=0.05), _vehicles(train_windows=12), state_dir=tmp_path)
+    assert [(entry["completed"], entry["evaluated"]) for entry in run.history] == [(3, 3), (3, 3)]
+
+
 def test_best_round_is_the_lowest_federated_ade_and_a_model_can_be_kept(tmp_path: Path) -> None:
     assert best_round([{"round": 1, "ade": None}, {"round": 2, "ade": 0.5}, {"round": 3, "ade": 0.4}]) == 3
     assert best_round([{"round": 1, "ade": 0.4}, {"round": 2, "ade": 0.4}]) == 1

@@ -13,7 +13,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
@@ -169,16 +169,29 @@ def windows_of_splits(
     return require_windows(train, "train", source), require_windows(test, "test", source)
 
 
+def _check_duration(duration_s: float) -> None:
+    if duration_s < MIN_DURATION_S:
+        raise ValueError(
+            f"duration_s must be at least {MIN_DURATION_S:g} s so that the test split holds a window, "
+            f"got {duration_s:g}"
+        )
+
+
+def _scene_description(domain: str, seed: int, duration_s: float) -> str:
+    return f"synthetic {domain} scene of {duration_s:g} s (seed {seed})"
+
+
+def synthetic_scene(domain: str, seed: int, duration_s: float) -> SceneRows:
+    """One simulated scene's rows, named by its domain and seed."""
+    return SceneRows(f"{domain}-seed{seed}", simulate_crowd(domain, duration_s, seed))
+
+
 class SyntheticCrowdProvider(SplitsOnceProvider):
     """Windows of one simulated scene of a crowd domain; simulated once, on first use."""
 
     def __init__(self, domain: str, seed: int, duration_s: float = DEFAULT_DURATION_S) -> None:
         crowd_spec(domain)
-        if duration_s < MIN_DURATION_S:
-            raise ValueError(
-                f"duration_s must be at least {MIN_DURATION_S:g} s so that the test split holds a window, "
-                f"got {duration_s:g}"
-            )
+        _check_duration(duration_s)
         self._domain = domain
         self.seed = seed
         self.duration_s = duration_s
@@ -189,12 +202,11 @@ class SyntheticCrowdProvider(SplitsOnceProvider):
 
     @property
     def description(self) -> str:
-        return f"synthetic {self._domain} scene of {self.duration_s:g} s (seed {self.seed})"
+        return _scene_description(self._domain, self.seed, self.duration_s)
 
     def row_splits(self) -> RowSplits:
         """The simulated scene's rows, cut by time; simulated anew on each call."""
-        rows = simulate_crowd(self._domain, self.duration_s, self.seed)
-        train, test = split_scene_by_time(SceneRows(f"{self._domain}-seed{self.seed}", rows))
+        train, test = split_scene_by_time(synthetic_scene(self._domain, self.seed, self.duration_s))
         return [train], [test]
 
     def _compute_splits(self) -> WindowSplits:
@@ -309,6 +321,51 @@ def deal_tracks(recording: LabelledRows, shares: Sequence[int]) -> list[Labelled
     return parts
 
 
+class DealtRecordings:
+    """Recordings whose pedestrians ``vehicles`` vehicles share, each pedestrian seen by one vehicle only.
+
+    Why: a fleet larger than its recordings cannot cut them into time ranges (a hundredth of a scene
+    holds no 20-step window), and simulating a crowd per vehicle costs a scene per vehicle. The
+    recordings are loaded (read or simulated) on the first vehicle's use and dealt once
+    (:func:`deal_tracks`), however many vehicles share them.
+    """
+
+    def __init__(self, description: str, load: Callable[[], Sequence[LabelledRows]], vehicles: int) -> None:
+        if vehicles < 1:
+            raise ValueError(f"vehicles must be >= 1, got {vehicles}")
+        self.description = description
+        self.vehicles = vehicles
+        self._load = load
+
+    @cached_property
+    def shares(self) -> tuple[tuple[LabelledRows, ...], ...]:
+        """``shares[i]``: vehicle ``i``'s part of every recording."""
+        dealt = [deal_tracks(recording, [1] * self.vehicles) for recording in self._load()]
+        return tuple(tuple(parts[index] for parts in dealt) for index in range(self.vehicles))
+
+
+@dataclass(frozen=True)
+class PedestrianShare(SplitsOnceProvider):
+    """Vehicle ``index``'s share of :class:`DealtRecordings`, each recording's part cut by time into train and test,
+    so every vehicle sees some of every recording's people and tests on the last part of their time."""
+
+    domain: str
+    recordings: DealtRecordings
+    index: int
+
+    @property
+    def description(self) -> str:
+        return f"pedestrian share {self.index} of {self.recordings.vehicles} of {self.recordings.description}"
+
+    def row_splits(self) -> RowSplits:
+        """The share's rows of every recording, cut by the share's own time span."""
+        halves = [split_scene_by_time(SceneRows(part.scene, part.rows)) for part in self.recordings.shares[self.index]]
+        return [train for train, _ in halves], [test for _, test in halves]
+
+    def _compute_splits(self) -> WindowSplits:
+        return windows_of_splits(self.row_splits(), self.description)
+
+
 # A vehicle of a by-track dataset tests on one agent in five, like the time split's last fifth.
 TRACK_SHARES = (4, 1)
 
@@ -373,6 +430,36 @@ def synthetic_shard(
     """Client ``index`` of a synthetic fleet: domain ``DOMAINS[index % len(DOMAINS)]``, own seed."""
     _check_shard(index, num_clients)
     return SyntheticCrowdProvider(DOMAINS[index % len(DOMAINS)], client_seed(seed, index), duration_s)
+
+
+def _synthetic_recordings(domain: str, seed: int, duration_s: float) -> list[LabelledRows]:
+    scene = synthetic_scene(domain, seed, duration_s)
+    return [LabelledRows(scene.scene, scene.rows, None)]
+
+
+def synthetic_scene_shares(
+    num_clients: int, vehicles_per_scene: int, seed: int, duration_s: float = DEFAULT_DURATION_S
+) -> list[PedestrianShare]:
+    """A synthetic fleet whose vehicles share scenes: scene ``s`` (domain ``DOMAINS[s % len(DOMAINS)]``, own seed)
+    dealt among vehicles ``s * vehicles_per_scene`` onwards (the last scene among the vehicles left over).
+
+    Why: a fleet of thousands costs a simulation per ``vehicles_per_scene`` vehicles instead of one per
+    vehicle, and a vehicle holds only its share of a crowd. With one vehicle per scene it is
+    :func:`synthetic_shard`'s fleet.
+    """
+    if num_clients < 1 or vehicles_per_scene < 1:
+        raise ValueError(f"num_clients and vehicles_per_scene must be >= 1, got {num_clients} and {vehicles_per_scene}")
+    _check_duration(duration_s)
+    shares = []
+    for scene, first in enumerate(range(0, num_clients, vehicles_per_scene)):
+        domain, scene_seed = DOMAINS[scene % len(DOMAINS)], client_seed(seed, scene)
+        recordings = DealtRecordings(
+            _scene_description(domain, scene_seed, duration_s),
+            partial(_synthetic_recordings, domain, scene_seed, duration_s),
+            min(vehicles_per_scene, num_clients - first),
+        )
+        shares.extend(PedestrianShare(domain, recordings, index) for index in range(recordings.vehicles))
+    return shares
 
 
 def files_shard(path: str | Path, index: int, num_clients: int) -> EthUcyFilesProvider:
