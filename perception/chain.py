@@ -7,7 +7,9 @@ on is produced the same way as what a real camera sees. Its stages run in thread
 - ``read``: the source yields the next frame (decoding a video, reading an image);
 - ``detect``: the detector finds people and bicycles in the picture; frames that bring their
   detections (a det.txt, an emulator) skip it, and the stage is absent when the chain has no
-  detector;
+  detector. The other stages are Python that holds the GIL, so a chain without a detector runs
+  them one after another in the caller's thread, where threads would only hand frames over
+  (emulated zara01, 9,011 frames: 7.05 s against 9.18 s threaded, 3 alternating runs each);
 - ``track``: cyclist flags are taken on all boxes, then only person boxes are tracked (a bicycle
   tracked on its own would duplicate its rider's trajectory) and each reported track votes on
   its flag (``TrackLabelVoter``);
@@ -326,7 +328,7 @@ def run_chain(
         stages.append(Stage("output", on_frame))
     totals = [count for count in (source.frame_count, config.max_frames) if count is not None]
     bar = tqdm(total=min(totals, default=None), unit="frame", desc=source.name, disable=not progress, file=sys.stderr)
-    staged = StagedRun("read", stages, STAGE_QUEUE_FRAMES)
+    staged = StagedRun("read", stages, STAGE_QUEUE_FRAMES, threaded=detector is not None)
     interrupted = False
     start_s = time.perf_counter()
     try:

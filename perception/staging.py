@@ -16,6 +16,11 @@ The last stage runs in the caller's thread, where a KeyboardInterrupt lands. An 
 stage travels down the queues behind the items before it (so those are still finished) and is
 raised again in the caller, the same exception with a note naming the stage; then, as on any
 exit, every thread is told to stop and is joined before ``run`` returns or raises.
+
+Threads pay only where a stage lets go of the GIL. When none does (a chain fed detections, from a
+det.txt or an emulator, is Python from end to end) they can only hand items over, so a run made
+with ``threaded=False`` does the same stages one after another in the caller's thread: the same
+order, timings, notes and stop, without the hand-offs.
 """
 
 from __future__ import annotations
@@ -100,7 +105,7 @@ class StagedRun:
     spends in the stage, whatever the number of workers (``workers`` tells it, per stage).
     """
 
-    def __init__(self, read_stage: str, stages: Sequence[Stage], queue_items: int) -> None:
+    def __init__(self, read_stage: str, stages: Sequence[Stage], queue_items: int, *, threaded: bool = True) -> None:
         if not stages:
             raise ValueError("a staged run needs at least one stage after reading")
         names = [read_stage, *(stage.name for stage in stages)]
@@ -110,6 +115,9 @@ class StagedRun:
             raise ValueError(f"queue_items must be >= 1, got {queue_items}")
         if stages[-1].replicas:
             raise ValueError(f"the last stage ({stages[-1].name}) runs in the caller's thread: it takes no replicas")
+        if not threaded and (replicated := [stage.name for stage in stages if stage.replicas]):
+            raise ValueError(f"a run in the caller's thread has one worker per stage; {replicated} have replicas")
+        self._threaded = threaded
         self._read_stage = read_stage
         self._stages = tuple(stages)
         self._queues: list[queue.Queue[Any]] = [queue.Queue(maxsize=queue_items) for _ in stages]
@@ -131,6 +139,9 @@ class StagedRun:
         ``on_done`` is called in the caller's thread after each item's last stage."""
         if self._halt.is_set():
             raise RuntimeError("a staged run runs once: its queues are spent")
+        if not self._threaded:
+            self._run_inline(items, until, on_done)
+            return
         threads = [threading.Thread(target=self._read, args=(items, until), name=f"fedvru-{self._read_stage}", daemon=True)]
         for index, stage in enumerate(self._stages[:-1]):
             turns = _Turns()
@@ -155,6 +166,33 @@ class StagedRun:
             self._halt.set()
             for thread in threads:
                 thread.join()
+
+    def _run_inline(
+        self, items: Iterable[Any], until: threading.Event | None, on_done: Callable[[], object] | None
+    ) -> None:
+        iterator = iter(items)
+        try:
+            while until is None or not until.is_set():
+                try:
+                    item = self._timed(self._read_stage, 0, next, iterator)
+                except StopIteration:
+                    break
+                except Exception as error:
+                    self._noted(self._read_stage, error)
+                    raise
+                for stage in self._stages:
+                    try:
+                        item = self._timed(stage.name, 0, stage.step, item)
+                    except Exception as error:
+                        self._noted(stage.name, error)
+                        raise
+                self.items_done += 1
+                if on_done is not None:
+                    on_done()
+        finally:
+            self._halt.set()
+            if isinstance(iterator, Generator):
+                iterator.close()
 
     def _timed(self, stage: str, worker: int, step: Callable[[Any], Any], item: Any) -> Any:
         start_s = time.perf_counter()
@@ -182,9 +220,13 @@ class StagedRun:
                     return _END
 
     @staticmethod
-    def _failure(stage: str, error: BaseException) -> _Failure:
+    def _noted(stage: str, error: BaseException) -> BaseException:
         error.add_note(f"raised in the {stage} stage of the perception chain")
-        return _Failure(error)
+        return error
+
+    @classmethod
+    def _failure(cls, stage: str, error: BaseException) -> _Failure:
+        return _Failure(cls._noted(stage, error))
 
     def _read(self, items: Iterable[Any], until: threading.Event | None) -> None:
         iterator = iter(items)

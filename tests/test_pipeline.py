@@ -232,6 +232,20 @@ def test_emulated_ethucy_shard_runs_the_chain_into_windows() -> None:
     assert np.median(errors_m) < 0.1  # 2 px of emulated noise at ~42 px/m, then smoothed
 
 
+def test_a_chain_without_a_detector_runs_in_the_callers_thread() -> None:
+    """Fed detections, every stage is Python holding the GIL: threads would only hand frames over."""
+    rows = simulate_crowd("plaza", 20.0, seed=3)
+    source, calibration = emulated_world_source(rows, TOP_DOWN_40_PX_PER_M, "plaza")
+    stage_threads: set[str] = set()
+
+    def on_frame(_: object) -> None:
+        stage_threads.update(thread.name for thread in threading.enumerate() if thread.name.startswith("fedvru-"))
+
+    result = run_perception(source, calibration, on_frame=on_frame, progress=False)
+    assert result.num_frames > 0 and stage_threads == set()
+    assert set(result.stages) == {"read", "track", "trajectories", "output"}
+
+
 def crowd_det_txt(tmp_path: Path) -> tuple[Path, Path]:
     """A det.txt of a simulated 60 s plaza crowd seen by a 10 frames/s camera, and its H.txt."""
     rows = simulate_crowd("plaza", 60.0, seed=3)

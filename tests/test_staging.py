@@ -187,3 +187,42 @@ def test_bad_stage_lists_are_clear_errors() -> None:
         StagedRun("read", [Stage("out", lambda item: item)], queue_items=0)
     with pytest.raises(ValueError, match="caller's thread: it takes no replicas"):
         StagedRun("read", [Stage("out", lambda item: item, (lambda item: item,))], queue_items=1)
+
+
+def test_a_run_in_the_callers_thread_keeps_order_timings_notes_and_the_stop() -> None:
+    caller = threading.get_ident()
+    ran_in: set[int] = set()
+    seen: list[int] = []
+
+    def track(item: int) -> int:
+        ran_in.add(threading.get_ident())
+        if item == 7:
+            raise ValueError("frame 7 has no boxes")
+        return item
+
+    run = StagedRun("read", [Stage("track", track), Stage("out", seen.append)], queue_items=1, threaded=False)
+    with pytest.raises(ValueError, match="frame 7") as raised:
+        run.run(iter(range(1000)))
+    assert raised.value.__notes__ == ["raised in the track stage of the perception chain"]
+    assert seen == list(range(7)) and run.items_done == 7 and ran_in == {caller}
+    assert set(run.busy_s) == {"read", "track", "out"} and run.workers == {"read": 1, "track": 1, "out": 1}
+
+    until, closed = threading.Event(), threading.Event()
+
+    def frames() -> Iterator[int]:
+        try:
+            yield from range(1000)
+        finally:
+            closed.set()
+
+    def last(item: int) -> None:
+        if item == 3:
+            until.set()
+
+    inline = StagedRun("read", [Stage("out", last)], queue_items=1, threaded=False)
+    inline.run(frames(), until)
+    assert inline.items_done == 4 and closed.is_set()
+    with pytest.raises(RuntimeError, match="runs once"):
+        inline.run(range(3))
+    with pytest.raises(ValueError, match=r"one worker per stage; \['detect'\] have replicas"):
+        StagedRun("read", [Stage("detect", int, (int,)), Stage("out", int)], queue_items=1, threaded=False)
