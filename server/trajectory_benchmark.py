@@ -24,6 +24,7 @@ import json
 import logging
 import math
 import multiprocessing
+import shlex
 import statistics
 import sys
 import time
@@ -47,6 +48,7 @@ from fedvru.common.config import add_setting_argument
 from fedvru.server.config import PRIVACY_SETTINGS, ServerConfig
 from fedvru.server.memory_fleet import VirtualVehicle, run_in_memory
 from fedvru.server.service import ModelVersion
+from fedvru.server.strategy import LearningRateSchedule
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +82,9 @@ METRICS = ("ade", "fde")
 # fleet), so of the DP settings the benchmark takes all but the quorum.
 ENCODING_SETTINGS = ("update_encoding", "topk_fraction", "topk_error_feedback")
 BENCHMARK_PRIVACY_SETTINGS = tuple(name for name in PRIVACY_SETTINGS if name != "min_fit_results")
+# ServerConfig settings of the client learning rate over rounds; centralised and local-only training
+# follow the same schedule over their epochs.
+SCHEDULE_SETTINGS = ("lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma")
 
 Table = dict[str, dict[str, dict[str, float]]]  # method -> test set (or group) -> metric -> metres
 Stats = dict[str, dict[str, dict[str, object]]]  # method -> row -> metric -> {mean, std, per_seed}
@@ -91,6 +96,7 @@ class TrainingPlan:
 
     methods: tuple[str, ...] = DEFAULT_METHODS
     model: str = DEFAULT_MODEL  # the architecture of every slstm-* method
+    model_hparams: Mapping[str, object] = field(default_factory=dict)  # its hyper-parameters (the rest: defaults)
     epochs: int = FULL["epochs"]  # centralized and local training
     rounds: int = FULL["rounds"]  # federated rounds
     local_epochs: int = 1
@@ -103,6 +109,26 @@ class TrainingPlan:
     window_stride: int = FULL["window_stride"]  # keep every n-th training and validation window
     select_on_validation: bool = True  # keep the epoch / round with the best validation ADE, not the last
     federation: Mapping[str, object] = field(default_factory=dict)  # ENCODING_SETTINGS and DP settings of every federated method
+    schedule: Mapping[str, object] = field(default_factory=dict)  # SCHEDULE_SETTINGS: over rounds, or over epochs
+
+    def learning_rates(self, epochs: int) -> tuple[float, ...]:
+        """The client learning rate of each of ``epochs`` epochs under the plan's schedule (taking epochs for rounds)."""
+        schedule = LearningRateSchedule(
+            str(self.schedule.get("lr_schedule", "constant")), epochs,  # type: ignore[arg-type]
+            float(self.schedule.get("lr_min_fraction", LearningRateSchedule.min_fraction)),  # type: ignore[arg-type]
+            int(self.schedule.get("lr_step_rounds", LearningRateSchedule.step_rounds)),  # type: ignore[call-overload]
+            float(self.schedule.get("lr_step_gamma", LearningRateSchedule.step_gamma)),  # type: ignore[arg-type]
+        )
+        return tuple(schedule.learning_rate(self.learning_rate, epoch) for epoch in range(1, epochs + 1))
+
+    @property
+    def model_label(self) -> str:
+        """The model as the tables name it: its registry name, and its hyper-parameters if any are set."""
+        return f"{self.model} {json.dumps(dict(self.model_hparams), sort_keys=True)}" if self.model_hparams else self.model
+
+    def hparams_of(self, model: str) -> Mapping[str, object]:
+        """The hyper-parameters a method's ``model`` is built with: the plan's for its own model, none for a fixed baseline."""
+        return self.model_hparams if model == self.model else {}
 
     @property
     def trains(self) -> bool:
@@ -187,12 +213,13 @@ class SeedResults:
 
 
 def _training_config(plan: TrainingPlan, epochs: int, seed: int) -> LocalTrainingConfig:
-    return LocalTrainingConfig(epochs=epochs, batch_size=plan.batch_size, learning_rate=plan.learning_rate, seed=seed)
+    return LocalTrainingConfig(epochs=epochs, batch_size=plan.batch_size, learning_rate=plan.learning_rate, seed=seed,
+                               epoch_learning_rates=plan.learning_rates(epochs))
 
 
-def _fresh_model(name: str, seed: int) -> TrajectoryModel:
+def _fresh_model(name: str, hparams: Mapping[str, object], seed: int) -> TrajectoryModel:
     torch.manual_seed(seed)
-    return build_model(name)
+    return build_model(name, hparams)
 
 
 class _BestOnValidation:
@@ -207,6 +234,7 @@ class _BestOnValidation:
 
     def observe(self, epoch: int) -> None:
         ade = evaluate(self.model, self.val_windows).ade_m
+        log.info("epoch %d: validation ADE %.4f m", epoch, ade)
         if ade < self.best_ade:
             self.best_ade, self.best_epoch = ade, epoch
             self._best_state = {name: t.detach().clone() for name, t in self.model.state_dict().items()}
@@ -219,7 +247,7 @@ def _train_central(
     plan: TrainingPlan, model_name: str, windows: list[SceneWindow], val_windows: list[SceneWindow], seed: int
 ) -> tuple[TrajectoryModel, int]:
     """A model trained for ``plan.epochs`` and the epoch kept (the best on ``val_windows``, or the last)."""
-    model = _fresh_model(model_name, seed)
+    model = _fresh_model(model_name, plan.hparams_of(model_name), seed)
     if not (plan.select_on_validation and val_windows):
         train_local(model, windows, _training_config(plan, plan.epochs, seed))
         return model, plan.epochs
@@ -240,6 +268,7 @@ def _federated(
     everyone = len(vehicles)
     settings: dict[str, object] = {
         "insecure": True, "metrics_port": 0, "num_rounds": plan.rounds, "seed": seed, "model": plan.model,
+        "model_hparams_json": json.dumps(dict(plan.model_hparams)), **plan.schedule,
         "local_epochs": plan.local_epochs, "batch_size": plan.batch_size, "learning_rate": plan.learning_rate,
         "min_available_clients": everyone, "min_fit_clients": everyone, "min_fit_results": everyone,
         "min_evaluate_clients": everyone, "round_timeout_s": FEDERATED_DEADLINE_S, "eval_timeout_s": FEDERATED_DEADLINE_S,
@@ -252,7 +281,7 @@ def _federated(
 
     run = run_in_memory(ServerConfig(**settings), vehicles, on_commit=keep)  # type: ignore[arg-type]
     kept = best_round(run.history) if plan.select_on_validation else plan.rounds
-    model = build_model(plan.model)
+    model = build_model(plan.model, plan.model_hparams)
     model.load_state_dict(states[kept])
     return model, run.history, kept
 
@@ -554,7 +583,7 @@ def write_run_files(
     selected = by_unit_and_seed(per_seed, "selected")
     if curves:
         plot_curves(curves, run.out_dir / "plots" / "federated_curves.png")
-    record = RunRecord(command, time.perf_counter() - started_s, run.seeds, training.model)
+    record = RunRecord(command, time.perf_counter() - started_s, run.seeds, training.model_label)
     out = run.out_dir
     write_json(out / "results.json", deterministic)
     if training.best_of > 1:
@@ -606,12 +635,18 @@ def add_training_arguments(parser: argparse.ArgumentParser, default_methods: Seq
                              f"(default: {','.join(default_methods)})")
     parser.add_argument("--model", choices=[m for m in model_names() if m != "cv"], default=DEFAULT_MODEL,
                         help=f"architecture of every slstm-* method (central, local, federated); default {DEFAULT_MODEL}")
+    add_setting_argument(parser, ServerConfig, "model_hparams_json")
     parser.add_argument("--epochs", type=int, default=None,
                         help=f"centralized/local training epochs (default: {f['epochs']}; --quick: {q['epochs']})")
     parser.add_argument("--rounds", type=int, default=None,
                         help=f"federated rounds (default: {f['rounds']}; --quick: {q['rounds']})")
     parser.add_argument("--local-epochs", type=int, default=TrainingPlan.local_epochs, help="epochs per federated round")
-    parser.add_argument("--learning-rate", type=float, default=TrainingPlan.learning_rate, help="Adam learning rate")
+    parser.add_argument("--learning-rate", type=float, default=TrainingPlan.learning_rate,
+                        help="Adam learning rate (of the first round / epoch under --lr-schedule)")
+    schedule = parser.add_argument_group("client learning rate over federated rounds (centralised and local-only "
+                                         "training: over their epochs)")
+    for name in SCHEDULE_SETTINGS:
+        add_setting_argument(schedule, ServerConfig, name)
     parser.add_argument("--proximal-mu", type=float, default=TrainingPlan.proximal_mu, help="FedProx mu of slstm-fedprox")
     parser.add_argument("--adaptive-server-learning-rate", type=float, default=TrainingPlan.adaptive_server_learning_rate,
                         help="server step size eta of slstm-fedadam and slstm-fedyogi (default: "
@@ -652,19 +687,29 @@ def training_from_args(args: argparse.Namespace) -> tuple[TrainingPlan, RunSetti
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(METHODS)}")
     seeds = _budget(args, "seeds")
+    model_hparams = model_hparams_from_json(args.model, args.model_hparams_json)
     if min(seeds, _budget(args, "epochs"), _budget(args, "rounds"), _budget(args, "best_of"), _budget(args, "window_stride")) < 1:
         raise ValueError("--seeds, --epochs, --rounds, --best-of and --window-stride must be >= 1")
     training = TrainingPlan(
-        methods=methods, model=args.model, epochs=_budget(args, "epochs"), rounds=_budget(args, "rounds"),
+        methods=methods, model=args.model, model_hparams=model_hparams, epochs=_budget(args, "epochs"), rounds=_budget(args, "rounds"),
         local_epochs=args.local_epochs, learning_rate=args.learning_rate, proximal_mu=args.proximal_mu,
         adaptive_server_learning_rate=args.adaptive_server_learning_rate,
         mu_sweep=tuple(float(m) for m in args.mu_sweep.split(",") if m), best_of=_budget(args, "best_of"),
         window_stride=_budget(args, "window_stride"), select_on_validation=args.selection == "best-val",
         federation={name: getattr(args, name) for name in (*ENCODING_SETTINGS, *BENCHMARK_PRIVACY_SETTINGS)},
+        schedule={name: getattr(args, name) for name in SCHEDULE_SETTINGS},
     )
+    training.learning_rates(training.epochs)  # the schedule refuses bad settings here, before any training
     run = RunSettings(out_dir=args.out, seeds=tuple(range(args.seed, args.seed + seeds)), workers=max(1, args.workers),
                       threads_per_worker=max(1, args.threads))
     return training, run
+
+
+def model_hparams_from_json(model: str, text: str) -> dict[str, object]:
+    """``--model-hparams-json`` as the server reads its ``model_hparams_json``, checked by building ``model`` with it."""
+    hparams = ServerConfig(insecure=True, model=model, model_hparams_json=text).model_hparams  # as every federation here
+    build_model(model, hparams)  # unknown names and wrongly typed values fail here, before any training
+    return hparams
 
 
 _NOT_OPTIONS = {"command", "handler", "suite", "suite_run", "log_level"}
@@ -676,7 +721,7 @@ def command_line(args: argparse.Namespace) -> str:
     for name, value in vars(args).items():
         if name in _NOT_OPTIONS or value is None or value is False or value == "":
             continue
-        words.append(f"--{name.replace('_', '-')}" + ("" if value is True else f" {value}"))
+        words.append(f"--{name.replace('_', '-')}" + ("" if value is True else f" {shlex.quote(str(value))}"))
     return " ".join(words)
 
 

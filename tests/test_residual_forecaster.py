@@ -16,6 +16,7 @@ from fedvru.common.models.social_lstm import (
     from_heading_frame,
     heading_rotations,
     neighbour_pairs,
+    scale_and_reverse,
     to_heading_frame,
 )
 from fedvru.common.training.local import LocalTrainingConfig, evaluate, train_local
@@ -156,3 +157,42 @@ def test_samples_are_reproducible_rollouts_around_the_mean_and_best_of_twenty_be
     assert best.per_pedestrian_min_ade_m < deterministic.ade_m
     assert best.per_pedestrian_min_fde_m < deterministic.fde_m
     assert best == best_of_k_errors(model, test_windows, k=20, seed=7)
+
+
+def test_scale_jitter_scales_each_window_alike_and_time_reversal_plays_half_of_them_backwards() -> None:
+    batch = collate_windows(walker_windows(8, seed=4))
+    positions_m = torch.cat([batch.observed_m, batch.future_m], 1).double()
+    steps_m = positions_m.diff(dim=1).norm(dim=-1)
+    scaled = scale_and_reverse(positions_m, batch.window_index, torch.Generator().manual_seed(1), scale_jitter=0.2,
+                               time_reversal=False)
+    reversed_m = scale_and_reverse(positions_m, batch.window_index, torch.Generator().manual_seed(1), scale_jitter=0.0,
+                                   time_reversal=True)
+    flipped = set()
+    for window in range(8):
+        rows = batch.window_index == window
+        ratio = scaled[rows].diff(dim=1).norm(dim=-1) / steps_m[rows]
+        assert 0.8 <= float(ratio.min()) and float(ratio.max()) <= 1.2
+        torch.testing.assert_close(ratio, torch.full_like(ratio, float(ratio[0, 0])))  # one factor per window
+        if torch.equal(reversed_m[rows], positions_m[rows].flip(1)):
+            flipped.add(window)
+        else:
+            assert torch.equal(reversed_m[rows], positions_m[rows])
+    assert 0 < len(flipped) < 8
+    untouched = scale_and_reverse(positions_m, batch.window_index, torch.Generator(), scale_jitter=0.0, time_reversal=False)
+    assert torch.equal(untouched, positions_m)
+
+
+def test_scale_jitter_and_time_reversal_change_training_only_when_set() -> None:
+    windows = walker_windows(32, seed=2)
+    config = LocalTrainingConfig(epochs=1, batch_size=8, seed=5)
+    plain = train_local(fresh(seed=4), windows, config).mean_loss
+    assert train_local(fresh(seed=4, scale_jitter=0.0, time_reversal=False), windows, config).mean_loss == plain
+    for hparams in ({"scale_jitter": 0.3}, {"time_reversal": True}, {"augment": False, "time_reversal": True}):
+        model = fresh(seed=4, **hparams)
+        assert train_local(model, windows, config).mean_loss != plain, hparams
+        batch = collate_windows(windows[:4])
+        model.eval()
+        with torch.no_grad():  # evaluation never augments
+            torch.testing.assert_close(model.loss(batch), model.loss(batch))
+    with pytest.raises(ValueError, match="scale_jitter"):
+        build_model(NAME, {"scale_jitter": 1.0})

@@ -175,6 +175,30 @@ def test_slowdown_sleeps_in_proportion_to_the_step_time(monkeypatch: pytest.Monk
     assert 0.7 < sum(sleeps_s) / result.duration_s < 0.76
 
 
+def test_epoch_learning_rates_set_each_epochs_rate() -> None:
+    """One rate per epoch replaces learning_rate: equal rates train exactly as it, a vanishing second rate freezes the model."""
+    def after_each_epoch(config: LocalTrainingConfig) -> list[dict[str, torch.Tensor]]:
+        model = fresh_model()
+        states: list[dict[str, torch.Tensor]] = []
+        train_local(model, WINDOWS, config, on_epoch_end=lambda _: states.append(
+            {name: tensor.clone() for name, tensor in model.state_dict().items()}))
+        return states
+
+    plain = after_each_epoch(LocalTrainingConfig(epochs=2, learning_rate=0.05, optimizer="sgd"))
+    same = after_each_epoch(LocalTrainingConfig(epochs=2, learning_rate=1.0, optimizer="sgd", epoch_learning_rates=(0.05, 0.05)))
+    frozen = after_each_epoch(LocalTrainingConfig(epochs=2, learning_rate=0.05, optimizer="sgd",
+                                                  epoch_learning_rates=(0.05, 1e-12)))
+    for name in plain[1]:
+        assert torch.equal(same[1][name], plain[1][name]), name
+        assert torch.equal(frozen[0][name], plain[0][name]), name
+        torch.testing.assert_close(frozen[1][name], frozen[0][name], rtol=0, atol=1e-9)
+    assert any(not torch.allclose(plain[1][name], plain[0][name]) for name in plain[1])
+    with pytest.raises(ValueError, match="one rate > 0 per epoch"):
+        LocalTrainingConfig(epochs=2, epoch_learning_rates=(0.1,))
+    with pytest.raises(ValueError, match="one rate > 0 per epoch"):
+        LocalTrainingConfig(epochs=2, epoch_learning_rates=(0.1, 0.0))
+
+
 def test_empty_inputs_and_invalid_configs_are_rejected() -> None:
     with pytest.raises(ValueError, match="at least one"):
         train_local(fresh_model(), [], LocalTrainingConfig())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import statistics
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import pytest
 
 import fedvru.server.trajectory_benchmark as benchmark
 from fedvru.common.cli import main
+from fedvru.common.training.local import LocalTrainingConfig
 from fedvru.server.trajectory_benchmark import TrainingPlan, seed_statistics, with_groups
 from conftest import datasets_root, walker_windows
 
@@ -128,7 +130,8 @@ def test_model_reaches_every_slstm_method_and_the_sweep_only_when_asked(monkeypa
     assert plan.federated_overrides("slstm-fednova") == {"strategy": "fednova", "proximal_mu": 0.5}
     built: list[str] = []
     configs: list[object] = []
-    monkeypatch.setattr(benchmark, "_fresh_model", lambda name, seed: built.append(name) or benchmark.build_model("cv"))
+    monkeypatch.setattr(benchmark, "_fresh_model",
+                        lambda name, hparams, seed: built.append(name) or benchmark.build_model("cv"))
     monkeypatch.setattr(benchmark, "train_local", lambda *args, **kwargs: None)
 
     def no_federation(config: object, *args: object, **kwargs: object) -> None:
@@ -177,3 +180,54 @@ def test_dp_and_encoding_flags_reach_every_federated_method_and_the_curve_report
     parameters = sum(p.numel() for p in benchmark.build_model("vlstm").state_dict().values())
     assert all(entry["bytes_up"] < 0.6 * 3 * 4 * parameters for entry in history)  # three fp16 updates, not float32
     assert all(epsilon is not None and epsilon > 0 for epsilon in epsilons) and epsilons[0] < epsilons[1]
+
+
+SMALL_RESIDUAL = {"embedding_dim": 8, "hidden_dim": 16}
+
+
+def _parsed(*flags: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    benchmark.add_training_arguments(parser, benchmark.DEFAULT_METHODS)
+    return parser.parse_args(["--out", "x", *flags])
+
+
+def test_model_hparams_and_the_learning_rate_schedule_reach_central_and_federated_training(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``--model-hparams-json`` builds the slstm-* methods' model (not the fixed baselines'), and ``--lr-schedule``
+    anneals the client rate over federated rounds and over centralised epochs alike."""
+    args = _parsed("--methods", "vlstm,slstm-central,slstm-fedavg", "--model", "slstm-residual-cv",
+                   "--model-hparams-json", json.dumps(SMALL_RESIDUAL), "--lr-schedule", "cosine",
+                   "--lr-min-fraction", "0.5", "--epochs", "3", "--rounds", "2", "--learning-rate", "0.004")
+    plan, _ = benchmark.training_from_args(args)
+    assert plan.model_hparams == SMALL_RESIDUAL and plan.hparams_of("vlstm") == {}
+    assert plan.learning_rates(3) == pytest.approx((0.004, 0.003, 0.002))
+    assert plan.model_label == 'slstm-residual-cv {"embedding_dim": 8, "hidden_dim": 16}'
+    assert TrainingPlan().learning_rates(2) == (3e-3, 3e-3)  # the default: constant
+    command = benchmark.command_line(argparse.Namespace(suite="trajectories", **vars(args)))
+    words = shlex.split(command)  # the command repeats the run: the JSON survives the shell
+    assert json.loads(words[words.index("--model-hparams-json") + 1]) == SMALL_RESIDUAL
+    configs: list[LocalTrainingConfig] = []
+    real_train_local = benchmark.train_local
+    monkeypatch.setattr(benchmark, "train_local", lambda model, windows, config, **kwargs: configs.append(config)
+                        or real_train_local(model, windows, config, **kwargs))
+    servers: list[object] = []
+    real_run_in_memory = benchmark.run_in_memory
+    monkeypatch.setattr(benchmark, "run_in_memory", lambda config, *a, **k: servers.append(config)
+                        or real_run_in_memory(config, *a, **k))
+    clients = {name: walker_windows(6, seed) for seed, name in enumerate(("a", "b"))}
+    fold = benchmark.FoldData(clients, {name: walker_windows(2, 9) for name in clients}, {"t": walker_windows(2, 2)})
+    central, _ = benchmark._train_central(plan, plan.model, fold.pooled_train, fold.pooled_val, seed=0)
+    baseline, _ = benchmark._train_central(plan, "vlstm", fold.pooled_train, fold.pooled_val, seed=0)
+    federated, history, _ = benchmark._federated(plan, fold, plan.federated_overrides("slstm-fedavg"), seed=0)
+    assert central.cell.hidden_size == federated.cell.hidden_size == 16 and baseline.cell.hidden_size == 128
+    assert configs[0].epoch_learning_rates == pytest.approx((0.004, 0.003, 0.002))
+    server = servers[0]
+    assert server.model_hparams == SMALL_RESIDUAL and server.lr_schedule == "cosine"  # type: ignore[attr-defined]
+    assert server.lr_min_fraction == 0.5 and len(history) == 2  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("text", ['{"hidden": 16}', '{"hidden_dim": "16"}', "[16]", "{"])
+def test_bad_model_hparams_are_refused_before_training(text: str) -> None:
+    with pytest.raises(ValueError, match="hidden|JSON"):
+        benchmark.training_from_args(_parsed("--model", "slstm-residual-cv", "--model-hparams-json", text))

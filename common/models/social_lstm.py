@@ -224,6 +224,29 @@ def rotate_and_mirror(positions_m: Tensor, window_index: Tensor, generator: torc
     return torch.einsum("aij,atj->ati", transform.to(positions_m.dtype)[window_index], positions_m)
 
 
+def scale_and_reverse(
+    positions_m: Tensor, window_index: Tensor, generator: torch.Generator, *, scale_jitter: float, time_reversal: bool
+) -> Tensor:
+    """Scale each window's positions ``(A, T, 2)`` by a factor uniform in ``[1 - scale_jitter, 1 + scale_jitter]``
+    and, with ``time_reversal``, play half of the windows backwards.
+
+    What the heading frame of :class:`ResidualSocialLstm` leaves for augmentation to add: a rotation
+    and (nearly) a mirror change nothing in that frame, a scale changes every speed and spacing of a
+    window alike (walkers faster or slower than the training scenes'), and a window played backwards
+    is another plausible crowd (the observed steps become the reversed future). One draw per window
+    keeps its agents' layout consistent, as the pooling reads it. Nothing is drawn for a disabled
+    part, so enabling one leaves the other's draws as they were.
+    """
+    num_windows = int(window_index.max()) + 1
+    if scale_jitter > 0:
+        scale = 1.0 + scale_jitter * (2.0 * torch.rand(num_windows, generator=generator) - 1.0)
+        positions_m = positions_m * scale.to(positions_m.dtype)[window_index, None, None]
+    if time_reversal:
+        backwards = (torch.rand(num_windows, generator=generator) < 0.5)[window_index]
+        positions_m = torch.where(backwards[:, None, None], positions_m.flip(1), positions_m)
+    return positions_m
+
+
 Draw = Callable[[BivariateGaussian], Tensor]
 
 
@@ -432,7 +455,9 @@ class ResidualSocialLstm(TrajectoryModel):
       with the mean held fixed, so that :meth:`sample` (best-of-K) draws around the trained mean.
 
     ``augment`` mirrors and rotates training windows (:func:`rotate_and_mirror`, seeded by ``seed``);
-    in the heading frame only the mirroring changes what the model sees.
+    in the heading frame only the mirroring changes what the model sees. ``scale_jitter`` and
+    ``time_reversal`` add what that frame does not give (:func:`scale_and_reverse`, the same
+    generator, after the rotation); both are off by default.
     """
 
     def __init__(
@@ -444,14 +469,20 @@ class ResidualSocialLstm(TrajectoryModel):
         neighborhood_m: float = 2.0,
         nll_weight: float = 0.01,
         augment: bool = True,
+        scale_jitter: float = 0.0,
+        time_reversal: bool = False,
         seed: int = 0,
     ) -> None:
         super().__init__()
         if nll_weight < 0:
             raise ValueError(f"nll_weight must be >= 0, got {nll_weight}")
+        if not 0 <= scale_jitter < 1:
+            raise ValueError(f"scale_jitter must be in [0, 1), got {scale_jitter}")
         self.hidden_dim = hidden_dim
         self.nll_weight = nll_weight
         self.augment = augment
+        self.scale_jitter = scale_jitter
+        self.time_reversal = time_reversal
         self.pooling = SocialPooling(
             grid_size=grid_size, neighborhood_m=neighborhood_m, hidden_dim=hidden_dim, embedding_dim=embedding_dim
         )
@@ -475,9 +506,14 @@ class ResidualSocialLstm(TrajectoryModel):
         The NLL sees the mean detached: it fits the spread only, the displacement term the mean.
         """
         observed_m, future_m = batch.observed_m, batch.future_m
-        if self.training and self.augment:
+        rescales = self.scale_jitter > 0 or self.time_reversal
+        if self.training and (self.augment or rescales):
             positions_m = torch.cat([observed_m, future_m], 1)
-            positions_m = rotate_and_mirror(positions_m, batch.window_index, self.augment_generator)
+            if self.augment:
+                positions_m = rotate_and_mirror(positions_m, batch.window_index, self.augment_generator)
+            if rescales:
+                positions_m = scale_and_reverse(positions_m, batch.window_index, self.augment_generator,
+                                                scale_jitter=self.scale_jitter, time_reversal=self.time_reversal)
             observed_m, future_m = positions_m[:, :OBS_LEN], positions_m[:, OBS_LEN:]
         rotation = heading_rotations(observed_m)
         gaussians, steps_m = self._unroll(observed_m, neighbour_pairs(batch.window_index), rotation, lambda g: g.mean)

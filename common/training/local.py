@@ -46,10 +46,19 @@ class LocalTrainingConfig:
     seed: int = 0
     slowdown: float = 1.0  # simulated slower hardware: sleep (slowdown - 1) x step time after each step
     optimizer: ClientOptimizerName = "adam"
+    # One rate per epoch, replacing learning_rate (empty: learning_rate throughout): how centralised
+    # training follows, over its epochs, the schedule a federation follows over its rounds.
+    epoch_learning_rates: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.optimizer not in CLIENT_OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {', '.join(CLIENT_OPTIMIZERS)}, got {self.optimizer!r}")
+        if self.epoch_learning_rates and (
+            len(self.epoch_learning_rates) != self.epochs or min(self.epoch_learning_rates) <= 0
+        ):
+            raise ValueError(
+                f"epoch_learning_rates needs one rate > 0 per epoch ({self.epochs}), got {self.epoch_learning_rates}"
+            )
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs} and {self.batch_size}")
         if self.learning_rate <= 0 or self.proximal_mu < 0 or self.slowdown < 1:
@@ -152,7 +161,8 @@ def train_local(
     too short for one step yields ``local_steps == 0``. The budget and ``duration_s`` cover the
     training loop, not the setup: a process's first Adam construction imports ``torch._dynamo``
     (over a second), which must not eat a vehicle's first round. ``on_epoch_end(epoch)`` is called
-    after each completed epoch (1-based), e.g. for checkpoint selection on validation data.
+    after each completed epoch (1-based), e.g. for checkpoint selection on validation data. With
+    ``config.epoch_learning_rates`` every epoch starts by setting the optimiser to its rate.
     """
     if not windows:
         raise ValueError("train_local needs at least one training window")
@@ -179,6 +189,9 @@ def train_local(
             budget_exhausted = True
             break
         step_started_s = time.perf_counter()
+        if config.epoch_learning_rates and len(losses) % steps_per_epoch == 0:
+            for group in optimizer.param_groups:
+                group["lr"] = config.epoch_learning_rates[len(losses) // steps_per_epoch]
         batch = collate_windows([windows[index] for index in batch_indices])
         losses.append(_fedprox_step(model, batch, optimizer, global_params, config))
         if config.slowdown > 1:
