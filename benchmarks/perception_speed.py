@@ -9,20 +9,24 @@ time of the frame loop, model loading and imports excluded) and, where the chain
 A stage's time is summed over its workers, so ``detect`` is the time one frame spends in a
 detector, whatever the number of workers (W of them pass a frame every detect / W ms).
 
-Every detector configuration runs at every parallelism of the detect stage given: W detector
-workers (``--workers``) × OpenCV threads (``--opencv-threads``, one pool that the workers share),
-except those with W × threads above the core count, which only contend for the cores. Each runs
-``--repeats`` times, round robin over all of them: mean ± sample std. The machine may be shared,
+Every detector configuration runs on every runtime given (``--backends``: OpenCV DNN, and
+onnxruntime, on which a Darknet model runs as an ONNX graph built in memory; HOG has OpenCV only)
+at every parallelism of the detect stage given: W detector workers (``--workers``) × threads
+(``--opencv-threads``: OpenCV's one pool that the workers share, or each worker's onnxruntime
+session), except those with W × threads above the core count, which only contend for the cores.
+Each runs ``--repeats`` times, round robin over all of them: mean ± sample std. The machine may be shared,
 so the load average is recorded before and after every run; compare figures taken at similar
 load, and read the goal as met only at a load below the core count.
 
     python benchmarks/perception_speed.py [--frames 100] [--repeats 3] [--configs xl-608 hog]
-        [--workers 1 2] [--opencv-threads 1 2] [--out DIR]
+        [--backends opencv onnxruntime] [--workers 1 2] [--opencv-threads 1 2] [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import importlib.util
 import json
 import os
 import platform
@@ -43,6 +47,8 @@ STAGES = ("read", "detect", "track", "trajectories")
 GOAL_CONFIG = "xl-608"
 GOAL_FPS = 25.0
 RUN_TIMEOUT_S = 3600.0
+BACKENDS = ("opencv", "onnxruntime")
+DEFAULT_BACKENDS = list(BACKENDS) if importlib.util.find_spec("onnxruntime") is not None else ["opencv"]
 
 
 @dataclass(frozen=True)
@@ -53,11 +59,14 @@ class Config:
     model: str | None  # the .cfg/.weights stem under --models; None: HOG
     input_size_px: int | None = None
 
-    def detector_args(self, models: Path) -> list[str]:
+    def detector_args(self, models: Path, backend: str) -> list[str]:
         if self.model is None:
             return ["--detector", "hog"]
         cfg, weights = models / f"{self.model}.cfg", models / f"{self.model}.weights"
-        return ["--model", str(cfg), "--weights", str(weights), "--input-size", str(self.input_size_px)]
+        return ["--model", str(cfg), "--weights", str(weights), "--input-size", str(self.input_size_px), "--backend", backend]
+
+    def runs_on(self, backend: str) -> bool:
+        return self.model is not None or backend == "opencv"  # HOG is OpenCV's own
 
     def missing_files(self, models: Path) -> list[Path]:
         if self.model is None:
@@ -95,12 +104,12 @@ def parallelisms(workers: list[int], threads: list[int], cores: int) -> list[Par
 
 
 def perceive_summary(
-    video: Path, config: Config, parallelism: Parallelism, models: Path, frames: int | None
+    video: Path, config: Config, backend: str, parallelism: Parallelism, models: Path, frames: int | None
 ) -> dict[str, object]:
     """One run of ``fedvru perceive`` in a fresh process; its summary.json."""
     with tempfile.TemporaryDirectory(prefix="perception-speed-") as out:
         command = [sys.executable, "-m", "fedvru.common.cli", "perceive", "--video", str(video), "--out", out]
-        command += ["--no-progress", "--preview", "none", *config.detector_args(models), *parallelism.args()]
+        command += ["--no-progress", "--preview", "none", *config.detector_args(models, backend), *parallelism.args()]
         command += [] if frames is None else ["--max-frames", str(frames)]
         result = subprocess.run(command, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=REPO_ROOT)
         if result.returncode != 0:
@@ -123,6 +132,13 @@ class Run:
     load_after: list[float]
 
 
+def package_version(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def load_average() -> list[float]:
     return [round(value, 2) for value in os.getloadavg()]
 
@@ -135,7 +151,7 @@ def cpu_model() -> str:
     return names[0] if names else platform.processor() or platform.machine()
 
 
-def result_row(config: Config, parallelism: Parallelism, runs: list[Run]) -> dict[str, object]:
+def result_row(config: Config, backend: str, parallelism: Parallelism, runs: list[Run]) -> dict[str, object]:
     summaries = [run.summary for run in runs]
     stages: dict[str, object] = {}
     for stage in STAGES:
@@ -145,6 +161,7 @@ def result_row(config: Config, parallelism: Parallelism, runs: list[Run]) -> dic
         "config": config.name,
         "model": config.model or "hog",
         "input_size_px": config.input_size_px,
+        "backend": backend,
         "detector_workers": parallelism.detector_workers,
         "opencv_threads": parallelism.opencv_threads,
         "frames": summaries[0]["frames"],
@@ -161,7 +178,7 @@ def cell(figure: dict[str, object] | None, digits: int) -> str:
 
 
 TABLE_HEADER = (
-    f"{'config':<9} {'W':>2} {'threads':>7} {'frames':>6} {'chain frames/s':>16} "
+    f"{'config':<9} {'backend':<11} {'W':>2} {'threads':>7} {'frames':>6} {'chain frames/s':>16} "
     + " ".join(f"{s + ' ms':>15}" for s in STAGES)
     + f" {'tracks':>6}  load (1 min) over its runs"
 )
@@ -171,7 +188,7 @@ def table_row(row: dict[str, object]) -> str:
     stages = " ".join(f"{cell(row['stages_ms_per_frame'][s], 2):>15}" for s in STAGES)
     loads = [load[moment][0] for load in row["load_average_per_run"] for moment in ("before", "after")]
     return (
-        f"{row['config']:<9} {row['detector_workers']:>2} {row['opencv_threads']:>7} {row['frames']:>6} "
+        f"{row['config']:<9} {row['backend']:<11} {row['detector_workers']:>2} {row['opencv_threads']:>7} {row['frames']:>6} "
         f"{cell(row['chain_fps'], 2):>16} {stages} {row['tracks']:>6}  {min(loads):.2f}–{max(loads):.2f}"
     )
 
@@ -189,10 +206,21 @@ def main(argv: list[str] | None = None) -> int:
         "--configs", nargs="+", choices=list(CONFIGS), default=list(CONFIGS), help="configurations (default: all)"
     )
     parser.add_argument(
+        "--backends",
+        nargs="+",
+        choices=BACKENDS,
+        default=DEFAULT_BACKENDS,
+        help="detector runtimes (default: %(default)s; onnxruntime when installed); HOG runs on opencv only",
+    )
+    parser.add_argument(
         "--workers", nargs="+", type=int, default=[1, 2], help="detector workers to run each at (default: %(default)s)"
     )
     parser.add_argument(
-        "--opencv-threads", nargs="+", type=int, default=[1, 2], help="OpenCV threads to run each at (default: %(default)s)"
+        "--opencv-threads",
+        nargs="+",
+        type=int,
+        default=[1, 2],
+        help="OpenCV threads (onnxruntime: each session's) to run each at (default: %(default)s)",
     )
     args = parser.parse_args(argv)
     if not args.data.is_file():
@@ -211,19 +239,27 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"model files not found: {', '.join(map(str, missing))}")
     load_before = load_average()
-    cases = [(config, parallelism) for config in configs for parallelism in settings]
-    runs: dict[tuple[str, Parallelism], list[Run]] = {(config.name, parallelism): [] for config, parallelism in cases}
+    cases = [
+        (config, backend, parallelism)
+        for config in configs
+        for backend in args.backends
+        if config.runs_on(backend)
+        for parallelism in settings
+    ]
+    if not cases:
+        parser.error("no configuration runs on the backends given (HOG runs on opencv only)")
+    runs: dict[tuple[str, str, Parallelism], list[Run]] = {(c.name, b, p): [] for c, b, p in cases}
     for repeat in range(args.repeats):  # round robin, so that a change of the machine's load hits every case
-        for config, parallelism in cases:
+        for config, backend, parallelism in cases:
             before = load_average()
-            summary = perceive_summary(args.data, config, parallelism, args.models, args.frames)
-            runs[config.name, parallelism].append(Run(summary, before, load_average()))
+            summary = perceive_summary(args.data, config, backend, parallelism, args.models, args.frames)
+            runs[config.name, backend, parallelism].append(Run(summary, before, load_average()))
             print(
-                f"run {repeat + 1}/{args.repeats} {config.name} W={parallelism.detector_workers} "
+                f"run {repeat + 1}/{args.repeats} {config.name} {backend} W={parallelism.detector_workers} "
                 f"threads={parallelism.opencv_threads}: {summary['chain_fps']} frames/s",
                 flush=True,
             )
-    rows = [result_row(config, parallelism, runs[config.name, parallelism]) for config, parallelism in cases]
+    rows = [result_row(c, b, p, runs[c.name, b, p]) for c, b, p in cases]
     print("\n" + TABLE_HEADER)
     for row in rows:
         print(table_row(row))
@@ -237,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
             "processor": cpu_model(),
             "python": platform.python_version(),
             "opencv": cv2.__version__,
+            "onnxruntime": package_version("onnxruntime"),
             "load_average_before": load_before,
             "load_average_after": load_average(),
         },
@@ -245,13 +282,15 @@ def main(argv: list[str] | None = None) -> int:
         "results": rows,
         "goal": f"{GOAL_CONFIG} at ≥ {GOAL_FPS:g} frames/s through the chain",
         "goal_met": None if goal_row is None else goal_row["chain_fps"]["mean"] >= GOAL_FPS,
-        "goal_best": None if goal_row is None else {key: goal_row[key] for key in ("detector_workers", "opencv_threads")},
+        "goal_best": None if goal_row is None else {
+            key: goal_row[key] for key in ("backend", "detector_workers", "opencv_threads")
+        },
     }
     load_after = report["machine"]["load_average_after"]
     print(f"load average (1, 5, 15 min): {load_before} before, {load_after} after, on {os.cpu_count()} CPUs")
     measured = "not measured" if goal_row is None else (
         f"{goal_row['chain_fps']['mean']:.2f} frames/s at best "
-        f"(W={goal_row['detector_workers']}, threads={goal_row['opencv_threads']})"
+        f"({goal_row['backend']}, W={goal_row['detector_workers']}, threads={goal_row['opencv_threads']})"
     )
     verdict = "" if goal_row is None else (" (met)" if report["goal_met"] else " (not met)")
     print(f"goal {report['goal']}: {measured}{verdict}")

@@ -22,6 +22,7 @@ from fedvru.common.data.nuscenes import nuscenes_shard, vru_categories
 from fedvru.common.data.sdd import sdd_shard, vru_classes
 from fedvru.perception.calibration import load_calibration
 from fedvru.perception.chain import PerceptionConfig
+from fedvru.perception.detection import DetectorSpec
 from fedvru.perception.inputs import detector_spec, open_source
 from fedvru.perception.providers import ContinuousPerceptionProvider, PerceivedShardProvider
 from fedvru.perception.store import StoreLimits, TrajectoryStore
@@ -50,14 +51,19 @@ def perception_config(config: ClientConfig) -> PerceptionConfig:
     )
 
 
+def perception_detector(config: ClientConfig, chain: PerceptionConfig) -> DetectorSpec | None:
+    """The detector the perception settings name, sized for ``chain``: None for a det.txt replay."""
+    return detector_spec(
+        config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px,
+        backend=config.perception_backend, score_floor=chain.tracker.detection_score_floor, threads=chain.opencv_threads,
+    )
+
+
 def perception_provider(config: ClientConfig) -> ContinuousPerceptionProvider:
     """The vehicle's camera (or recording) perceived for the life of the client into its on-disk store."""
     assert config.perception_source is not None
     chain = perception_config(config)
-    detector = detector_spec(
-        config.perception_model, config.perception_weights, config.perception_detector, config.perception_input_size_px,
-        score_floor=chain.tracker.detection_score_floor,
-    )
+    detector = perception_detector(config, chain)
     perceived = open_source(
         config.perception_source_kind,
         config.perception_source,

@@ -9,7 +9,7 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import DEFAULT_INITIAL_BACKOFF_S, DEFAULT_MAX_BACKOFF_S, DEFAULT_RPC_TIMEOUT_S
-from fedvru.perception.kinds import DetectorKind, SourceKind, TrackerKind
+from fedvru.perception.kinds import Backend, DetectorKind, SourceKind, TrackerKind
 
 # The token is read from a file or from this variable, never from a setting, so that it shows
 # neither in ``ps`` (a flag) nor in the repr of the config.
@@ -60,6 +60,10 @@ class ClientConfig:
     perception_model: Path | None = setting(None, "YOLO11 .onnx export, or Darknet .cfg (with perception_weights)")
     perception_weights: Path | None = setting(None, "Darknet .weights beside perception_model's .cfg")
     perception_input_size_px: int | None = setting(None, "detector input side in pixels; None: the model's own")
+    perception_backend: Backend = setting(
+        "opencv", "runtime of an ONNX or Darknet model: opencv, or onnxruntime (the onnxruntime extra; each detector "
+        "worker's session gets perception_opencv_threads threads)"
+    )
     perception_tracker: TrackerKind | None = setting(
         None, "tracker kind (ocbyte, sort), as fedvru perceive --tracker takes it; None: the chain's default"
     )

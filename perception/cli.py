@@ -74,7 +74,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DetectorSpec.confidence_threshold,
         help="detection threshold (default: %(default)s; lowered to the tracker's own floor if it uses weaker detections)",
     )
-    detector.add_argument("--backend", choices=get_args(Backend), default="opencv", help="runtime of an ONNX model")
+    detector.add_argument(
+        "--backend",
+        choices=get_args(Backend),
+        default="opencv",
+        help="runtime of an ONNX or Darknet model (a Darknet cfg + weights is converted to ONNX in memory for "
+        "onnxruntime; default: %(default)s)",
+    )
 
     world = parser.add_mutually_exclusive_group()
     world.add_argument("--homography", type=Path, help="image→world homography (ETH/UCY H.txt layout): metres")
@@ -95,8 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--opencv-threads",
         type=int,
         default=DEFAULT_OPENCV_THREADS,
-        help="OpenCV's thread pool (the detector's forward pass), shared by the detector workers; the chain's stages "
-        "run in threads of their own (default: %(default)s)",
+        help="OpenCV's thread pool (the detector's forward pass), shared by the detector workers; with --backend "
+        "onnxruntime, each worker's session gets this many threads. The chain's stages run in threads of their own "
+        "(default: %(default)s)",
     )
     run.add_argument(
         "--detector-workers",
@@ -146,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     )
     spec = detector_spec(
         args.model, args.weights, args.detector, args.input_size_px, args.confidence, args.backend,
-        score_floor=config.tracker.detection_score_floor,
+        score_floor=config.tracker.detection_score_floor, threads=config.opencv_threads,
     )
     perceived = open_source(
         kind,

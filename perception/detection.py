@@ -10,9 +10,12 @@ tracking (``fedvru.perception.sort``) and trajectory building never see which ne
   load so that another head (say YOLO26's end-to-end 1×300×6) is refused, not decoded as
   garbage. Runs on OpenCV DNN, or onnxruntime when installed.
 - ``darknet``: cfg + weights through ``cv2.dnn.readNetFromDarknet`` (OpenCV 4.x only: 5.x
-  dropped the importer and HOG, hence the pin to 4.x). The frame is stretched to the input
-  (Darknet's default, no letterbox); region rows are [cx, cy, w, h relative to the input,
-  objectness, class scores], the class columns already objectness × class probability.
+  dropped the importer and HOG, hence the pin to 4.x), or on onnxruntime as an ONNX graph built
+  in memory from the same files (``fedvru.perception.darknet_onnx``; XL @608 on one thread
+  spends 58 ms a frame in the detector against OpenCV's 144 ms, benchmarks/perception_speed.py). The frame is stretched to the
+  input (Darknet's default, no letterbox); region rows are OpenCV's on both runtimes: [cx, cy,
+  w, h relative to the input, objectness, class scores], the class columns already objectness ×
+  class probability.
 - ``hog``: OpenCV's Dalal–Triggs people detector, weight-free. Its boxes are the 64×128
   training window, which holds about 16 px of margin around the person on every side
   (Dalal & Triggs 2005), so they are shrunk by 16/64 of the width and 16/128 of the height on
@@ -20,9 +23,13 @@ tracking (``fedvru.perception.sort``) and trajectory building never see which ne
   shrinks, so by default the frame is upscaled for people down to 38 px. Its scores are SVM
   margins, not probabilities: the confidence threshold applies to the margin.
 
-No detector sets OpenCV's thread count: the chain decides it for all its stages at once. A
-detector's network is not safe to share between threads (``cv2.dnn.Net`` keeps its input and
-buffers in itself), so a chain with several detector workers gives each a ``replica()``.
+No detector sets OpenCV's thread count: the chain decides it for all its stages at once. An
+onnxruntime session has a pool of its own, sized by ``DetectorSpec.threads`` (intra-op; inter-op
+1), which the CLI sets from the chain's ``--opencv-threads``, so that W workers × threads stay
+within the cores (onnxruntime's default is one thread per core in every session). A detector's
+network is not safe to share between threads (``cv2.dnn.Net`` keeps its input and buffers in
+itself), so a chain with several detector workers gives each a ``replica()``, with a network or
+session of its own.
 
 All three share one post-processing: best class per box, confidence > τ (0.4 by default,
 strict like Ultralytics), only the kept classes, class-aware greedy NMS, boxes mapped back to
@@ -36,12 +43,12 @@ import errno
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol, Self
+from typing import Protocol, Self
 
 import cv2
 import numpy as np
 
-from fedvru.perception.kinds import DetectorKind
+from fedvru.perception.kinds import Backend, DetectorKind
 from fedvru.perception.sort import iou_matrix
 
 COCO_PERSON = 0
@@ -81,8 +88,6 @@ HOG_GROUP_THRESHOLD = 1
 # Cyclist rule: a person box over a bicycle box.
 CYCLIST_MIN_OVERLAP = 0.3  # intersection / the smaller box's area (side and front views give ~0.5–0.7)
 CYCLIST_MAX_CENTRE_OFFSET_FRAC = 0.4  # |person cx − bicycle cx| / bicycle width
-
-Backend = Literal["opencv", "onnxruntime"]
 
 
 @dataclass(frozen=True)
@@ -142,8 +147,9 @@ class DetectorSpec:
     confidence_threshold: float = 0.4  # for HOG an SVM margin, any real number
     nms_iou_threshold: float | None = None  # None: DEFAULT_NMS_IOU_THRESHOLDS[kind]
     class_ids: tuple[int, ...] = VRU_CLASS_IDS
-    backend: Backend = "opencv"  # ONNX only
+    backend: Backend = "opencv"  # ONNX and Darknet models
     max_detections: int = 300
+    threads: int = 1  # an onnxruntime session's intra-op threads (OpenCV's pool is the chain's, process-wide)
 
     def __post_init__(self) -> None:
         if self.kind not in ("onnx", "darknet", "hog"):
@@ -154,8 +160,8 @@ class DetectorSpec:
             raise ValueError("detector kind 'darknet' needs config_path (the .cfg beside the .weights)")
         if self.backend not in ("opencv", "onnxruntime"):
             raise ValueError(f"unknown backend {self.backend!r}; expected 'opencv' or 'onnxruntime'")
-        if self.backend != "opencv" and self.kind != "onnx":
-            raise ValueError(f"backend {self.backend!r} only runs ONNX models")
+        if self.backend != "opencv" and self.kind == "hog":
+            raise ValueError(f"backend {self.backend!r} runs ONNX and Darknet models, not HOG")
         if self.input_size_px is not None and self.input_size_px <= 0:
             raise ValueError(f"input_size_px must be positive, got {self.input_size_px}")
         if self.kind == "onnx" and self.input_size_px is not None and self.input_size_px % max(YOLO11_STRIDES):
@@ -170,6 +176,8 @@ class DetectorSpec:
             raise ValueError("class_ids must name at least one COCO class")
         if self.max_detections <= 0:
             raise ValueError(f"max_detections must be positive, got {self.max_detections}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
 
     @property
     def resolved_nms_iou_threshold(self) -> float:
@@ -338,15 +346,39 @@ def _opencv_onnx_runner(path: Path) -> OnnxRunner:
     return run
 
 
-def _onnxruntime_runner(path: Path, input_size_px: int) -> OnnxRunner:
+def _import_onnxruntime(*also: str):  # -> the onnxruntime module, imported only when a model runs on it
+    """onnxruntime (and the ``also`` modules it needs here), or an ImportError naming the extra that installs them."""
+    import importlib
+
     try:
-        import onnxruntime
+        for name in also:
+            importlib.import_module(name)
+        return importlib.import_module("onnxruntime")
     except ImportError as error:
-        raise ImportError("backend 'onnxruntime' needs the onnxruntime package (pip install onnxruntime)") from error
+        needed = " and ".join(("onnxruntime", *also))
+        raise ImportError(
+            f"backend 'onnxruntime' needs {needed} (the onnxruntime extra): pip install 'fedvru[onnxruntime]'"
+        ) from error
+
+
+def _onnxruntime_session(onnxruntime, model: Path | bytes, threads: int):  # -> onnxruntime.InferenceSession
+    """A CPU session of ``threads`` intra-op threads and no inter-op pool, all graph optimisations on:
+    onnxruntime's own default is a thread per core in every session, too many for W detector workers."""
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
+    source = str(model) if isinstance(model, Path) else model
+    return onnxruntime.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def _onnxruntime_runner(path: Path, input_size_px: int, threads: int) -> OnnxRunner:
+    onnxruntime = _import_onnxruntime()
     from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
 
     try:
-        session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        session = _onnxruntime_session(onnxruntime, path, threads)
     except (ort_errors.InvalidProtobuf, ort_errors.InvalidGraph, ort_errors.Fail) as error:
         raise ValueError(f"{path} is not an ONNX model onnxruntime can load: {error}") from error
     inputs, outputs = session.get_inputs(), session.get_outputs()
@@ -378,7 +410,7 @@ class YoloOnnxDetector(_BuiltFromSpec):
         super().__init__(spec)
         self.input_size_px = spec.input_size_px or YOLO11_INPUT_SIZE_PX
         if spec.backend == "onnxruntime":
-            self._run = _onnxruntime_runner(path, self.input_size_px)
+            self._run = _onnxruntime_runner(path, self.input_size_px, spec.threads)
         else:
             self._run = _opencv_onnx_runner(path)
         # One pass on a blank input checks the head before any frame is trusted to it.
@@ -416,15 +448,74 @@ def darknet_input_size(cfg_path: Path) -> tuple[int, int]:
         raise ValueError(f"{cfg_path}: no integer width and height in a [net] section; is it a Darknet cfg?") from None
 
 
-def _darknet_weight_count(weights_path: Path) -> int:
-    """Floats in a .weights file after its header (major, minor, revision, then seen as 32 or 64 bits)."""
+def _darknet_header_bytes(weights_path: Path) -> int:
+    """A .weights file's header: major, minor, revision (int32), then seen as int64 from version 0.2, else int32."""
     major, minor = (int(v) for v in np.fromfile(weights_path, dtype=np.int32, count=2))
-    header_bytes = 20 if major * 10 + minor >= 2 and major < 1000 and minor < 1000 else 16
-    return (weights_path.stat().st_size - header_bytes) // 4
+    return 20 if major * 10 + minor >= 2 and major < 1000 and minor < 1000 else 16
+
+
+def _darknet_weight_count(weights_path: Path) -> int:
+    """Floats in a .weights file after its header."""
+    return (weights_path.stat().st_size - _darknet_header_bytes(weights_path)) // 4
+
+
+def _check_darknet_weight_count(cfg_path: Path, weights_path: Path, needed: int) -> None:
+    """Darknet reads weights in order without checking the count: a mismatched pair would load as garbage."""
+    stored = _darknet_weight_count(weights_path)
+    if needed != stored:
+        raise ValueError(
+            f"{weights_path} holds {stored} parameters but {cfg_path} needs {needed}: the files do not belong together"
+        )
+
+
+# A Darknet network on a 1×3×H×W blob → its region rows (OpenCV DNN's layout, see the module
+# docstring), only those whose objectness exceeds the given floor.
+DarknetRunner = Callable[[np.ndarray, float], np.ndarray]
+
+
+def _opencv_darknet_runner(cfg_path: Path, weights_path: Path) -> DarknetRunner:
+    try:
+        net = cv2.dnn.readNetFromDarknet(str(cfg_path), str(weights_path))
+    except cv2.error as error:
+        raise ValueError(f"{cfg_path} + {weights_path} are not a Darknet model OpenCV can read: {error}") from error
+    needed = sum(
+        blob.size
+        for name in net.getLayerNames()
+        if (layer := net.getLayer(name)).type != "Region"  # a region layer's blob is the cfg's anchors
+        for blob in layer.blobs
+    )
+    _check_darknet_weight_count(cfg_path, weights_path, needed)
+    outputs = net.getUnconnectedOutLayersNames()
+
+    def run(blob: np.ndarray, min_objectness: float) -> np.ndarray:
+        net.setInput(blob)
+        rows = np.concatenate([output.reshape(-1, output.shape[-1]) for output in net.forward(outputs)])
+        return rows[rows[:, 4] > min_objectness]
+
+    return run
+
+
+def _onnxruntime_darknet_runner(
+    cfg_path: Path, weights_path: Path, width_px: int, height_px: int, threads: int
+) -> DarknetRunner:
+    onnxruntime = _import_onnxruntime("onnx")
+    from fedvru.perception.darknet_onnx import INPUT_NAME, darknet_graph, region_rows
+
+    graph = darknet_graph(cfg_path, weights_path, width_px, height_px)
+    session = _onnxruntime_session(onnxruntime, graph.model.SerializeToString(), threads)
+    names = [head.output for head in graph.heads]
+
+    def run(blob: np.ndarray, min_objectness: float) -> np.ndarray:
+        outputs = session.run(names, {INPUT_NAME: blob})
+        return np.concatenate([
+            region_rows(output, head, width_px, height_px, min_objectness) for output, head in zip(outputs, graph.heads)
+        ])
+
+    return run
 
 
 class DarknetDetector(_BuiltFromSpec):
-    """A Darknet YOLO (cfg + weights) on OpenCV DNN."""
+    """A Darknet YOLO (cfg + weights) on OpenCV DNN or onnxruntime."""
 
     def __init__(self, spec: DetectorSpec) -> None:
         cfg_path = _existing(spec.config_path, "Darknet cfg")
@@ -433,33 +524,19 @@ class DarknetDetector(_BuiltFromSpec):
         cfg_width, cfg_height = darknet_input_size(cfg_path)
         self.input_width_px = spec.input_size_px or cfg_width
         self.input_height_px = spec.input_size_px or cfg_height
-        try:
-            self._net = cv2.dnn.readNetFromDarknet(str(cfg_path), str(weights_path))
-        except cv2.error as error:
-            raise ValueError(f"{cfg_path} + {weights_path} are not a Darknet model OpenCV can read: {error}") from error
-        # OpenCV reads weights in order without checking the count: a mismatched pair loads as garbage.
-        needed = sum(
-            blob.size
-            for name in self._net.getLayerNames()
-            if (layer := self._net.getLayer(name)).type != "Region"  # a region layer's blob is the cfg's anchors
-            for blob in layer.blobs
-        )
-        stored = _darknet_weight_count(weights_path)
-        if needed != stored:
-            raise ValueError(
-                f"{weights_path} holds {stored} parameters but {cfg_path} needs {needed}: "
-                "the files do not belong together"
+        if spec.backend == "onnxruntime":
+            self._run = _onnxruntime_darknet_runner(
+                cfg_path, weights_path, self.input_width_px, self.input_height_px, spec.threads
             )
-        self._outputs = self._net.getUnconnectedOutLayersNames()
+        else:
+            self._run = _opencv_darknet_runner(cfg_path, weights_path)
 
     def detect(self, frame_bgr: np.ndarray) -> Detections:
         check_frame(frame_bgr)
         image, geometry = stretch(frame_bgr, self.input_width_px, self.input_height_px)
-        self._net.setInput(_blob(image))
-        rows = np.concatenate([output.reshape(-1, output.shape[-1]) for output in self._net.forward(self._outputs)])
         # A class score is objectness × class probability, so a row at objectness ≤ τ holds no
         # detection: dropping it first spares decoding all 5415 × 80 scores at 608 px (1.6 → 0.4 ms a frame).
-        rows = rows[rows[:, 4] > self.spec.confidence_threshold]
+        rows = self._run(_blob(image), self.spec.confidence_threshold)
         input_size_px = np.array([self.input_width_px, self.input_height_px] * 2, dtype=np.float64)
         boxes = cxcywh_to_xyxy(rows[:, :4] * input_size_px)
         return postprocess(boxes, rows[:, 5:], geometry, self.spec)

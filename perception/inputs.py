@@ -36,6 +36,7 @@ def detector_spec(
     confidence_threshold: float = DetectorSpec.confidence_threshold,
     backend: Backend = "opencv",
     score_floor: float | None = None,
+    threads: int = DetectorSpec.threads,
 ) -> DetectorSpec | None:
     """The detector named by a model file (kind from its suffix: .onnx, or a Darknet .cfg beside
     its .weights) or by kind alone (hog); None when nothing names one (a det.txt replay).
@@ -43,6 +44,7 @@ def detector_spec(
     ``score_floor`` is the tracker's (``TrackerConfig.detection_score_floor``): a tracker that
     uses weak detections too must get them, so the detector keeps down to the lower of the two.
     Which people end up in trajectories is still the tracker's decision, not this threshold's.
+    ``threads`` sizes an onnxruntime session (the chain's OpenCV threads, so that workers × threads fit the cores).
     """
     if kind is None:
         if model is None:
@@ -67,6 +69,7 @@ def detector_spec(
         input_size_px=input_size_px,
         confidence_threshold=confidence_threshold if score_floor is None else min(confidence_threshold, score_floor),
         backend=backend,
+        threads=threads,
     )
 
 

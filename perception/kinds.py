@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Literal
 
 DetectorKind = Literal["onnx", "darknet", "hog"]
+Backend = Literal["opencv", "onnxruntime"]  # the runtime of an ONNX or Darknet model
 SourceKind = Literal["video", "camera", "images", "det", "emulated"]
 SOURCE_KINDS: tuple[SourceKind, ...] = ("video", "camera", "images", "det", "emulated")
 TrackerKind = Literal["ocbyte", "sort"]

@@ -335,7 +335,7 @@ def test_onnxruntime_backend_without_the_package_says_how_to_get_it(
 ) -> None:
     model = write_yolo11_model(tmp_path / "m.onnx", [[320, 320, 64, 128]], [scores_for(COCO_PERSON, 0.9)])
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # what an absent package looks like to import
-    with pytest.raises(ImportError, match="pip install onnxruntime"):
+    with pytest.raises(ImportError, match=r"pip install 'fedvru\[onnxruntime\]'"):
         onnx_detector(model, "onnxruntime")
 
 
@@ -366,7 +366,7 @@ def test_spec_is_validated() -> None:
         DetectorSpec("darknet", model_path=Path("m.weights"))
     with pytest.raises(ValueError, match="unknown detector kind"):
         DetectorSpec("yolo", model_path=Path("m.onnx"))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="only runs ONNX"):
+    with pytest.raises(ValueError, match="runs ONNX and Darknet models, not HOG"):
         DetectorSpec("hog", backend="onnxruntime")
     with pytest.raises(ValueError, match="multiple of 32"):
         DetectorSpec("onnx", model_path=Path("m.onnx"), input_size_px=600)

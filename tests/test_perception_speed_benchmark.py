@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -29,8 +30,15 @@ def test_perception_speed_runs_the_chain_per_configuration(tmp_path: Path) -> No
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((tmp_path / "perception_speed.json").read_text())
     workers = [w for w in (1, 2) if w <= (os.cpu_count() or 1)]
-    cases = [(row["config"], row["detector_workers"], row["opencv_threads"]) for row in report["results"]]
-    assert cases == [(config, w, 1) for config in ("body-320", "hog") for w in workers]
+    backends = ["opencv", "onnxruntime"] if importlib.util.find_spec("onnxruntime") else ["opencv"]  # the default
+    cases = [(row["config"], row["backend"], row["detector_workers"], row["opencv_threads"]) for row in report["results"]]
+    assert cases == [
+        (config, backend, w, 1)
+        for config in ("body-320", "hog")
+        for backend in backends
+        if config != "hog" or backend == "opencv"  # HOG is OpenCV's own
+        for w in workers
+    ]
     for row in report["results"]:
         assert row["frames"] == 3 and len(row["chain_fps"]["runs"]) == 2 and row["chain_fps"]["mean"] > 0
         assert len(row["load_average_per_run"]) == 2

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import datasets_root, models_root
 
-from fedvru.client.cli import dataset_provider, perception_config
+from fedvru.client.cli import dataset_provider, perception_config, perception_detector
 from fedvru.client.config import ClientConfig
 from fedvru.common.cli import main
 from fedvru.common.config import ConfigError, load_config
@@ -300,6 +300,17 @@ def test_client_refuses_uncalibrated_perception_and_lets_a_camera_run() -> None:
     assert perception_config(chosen).detector_workers == PerceptionConfig().detector_workers  # None: the chain's default
     workers = load_config(ClientConfig, environ={}, flag_values={**camera, "perception_detector_workers": "1"})
     assert perception_config(workers).detector_workers == 1
+    darknet = {**camera, "perception_model": "m.cfg", "perception_weights": "m.weights"}
+    default = load_config(ClientConfig, environ={}, flag_values=darknet)
+    spec = perception_detector(default, perception_config(default))
+    assert spec is not None and (spec.kind, spec.backend, spec.threads) == ("darknet", "opencv", PerceptionConfig().opencv_threads)
+    runtime = load_config(ClientConfig, environ={}, flag_values={
+        **darknet, "perception_backend": "onnxruntime", "perception_opencv_threads": "2",
+    })
+    spec = perception_detector(runtime, perception_config(runtime))
+    assert spec is not None and (spec.kind, spec.backend, spec.threads) == ("darknet", "onnxruntime", 2)
+    with pytest.raises(ConfigError, match="'perception_backend' is 'tensorrt'; choose one of opencv, onnxruntime"):
+        load_config(ClientConfig, environ={}, flag_values={**camera, "perception_backend": "tensorrt"})
     with pytest.raises(ConfigError, match="'perception_tracker' is 'nope'; choose one of ocbyte, sort"):
         load_config(ClientConfig, environ={}, flag_values={**camera, "perception_tracker": "nope"})
     for name, value in (("perception_store_max_bytes", "0"), ("perception_store_max_age_s", "-1"), ("perception_detector_workers", "0")):
