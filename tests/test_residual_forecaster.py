@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 
 import pytest
 import torch
@@ -12,6 +13,7 @@ from fedvru.common.training.metrics import displacement_errors
 from fedvru.common.models.registry import TrajectoryBatch, TrajectoryModel, build_model, collate_windows
 from fedvru.common.models.social_lstm import (
     SocialPooling,
+    add_observation_noise,
     best_of_k_errors,
     from_heading_frame,
     heading_rotations,
@@ -187,7 +189,10 @@ def test_scale_jitter_and_time_reversal_change_training_only_when_set() -> None:
     config = LocalTrainingConfig(epochs=1, batch_size=8, seed=5)
     plain = train_local(fresh(seed=4), windows, config).mean_loss
     assert train_local(fresh(seed=4, scale_jitter=0.0, time_reversal=False), windows, config).mean_loss == plain
-    for hparams in ({"scale_jitter": 0.3}, {"time_reversal": True}, {"augment": False, "time_reversal": True}):
+    for hparams in (
+        {"scale_jitter": 0.3}, {"time_reversal": True}, {"augment": False, "time_reversal": True},
+        {"observation_noise_m": 0.05},
+    ):
         model = fresh(seed=4, **hparams)
         assert train_local(model, windows, config).mean_loss != plain, hparams
         batch = collate_windows(windows[:4])
@@ -196,3 +201,21 @@ def test_scale_jitter_and_time_reversal_change_training_only_when_set() -> None:
             torch.testing.assert_close(model.loss(batch), model.loss(batch))
     with pytest.raises(ValueError, match="scale_jitter"):
         build_model(NAME, {"scale_jitter": 1.0})
+    with pytest.raises(ValueError, match="observation_noise_m"):
+        build_model(NAME, {"observation_noise_m": -0.1})
+
+
+def test_observation_noise_has_one_std_per_window_up_to_its_maximum() -> None:
+    windows = walker_windows(40, seed=6)
+    batch = collate_windows(windows)
+    observed_m = batch.observed_m.double().repeat(1, 1, 500)  # 500 draws per position, to measure each std
+    noisy_m = add_observation_noise(observed_m, batch.window_index, torch.Generator().manual_seed(3), max_std_m=0.1)
+    noise_m = noisy_m - observed_m
+    stds = []
+    for window in range(len(windows)):
+        rows = noise_m[batch.window_index == window]
+        per_agent = rows.std(dim=(1, 2))
+        torch.testing.assert_close(per_agent, per_agent.mean().expand_as(per_agent), rtol=0.05, atol=2e-4)  # one std
+        stds.append(float(per_agent.mean()))
+    assert 0 <= min(stds) < 0.03 and 0.07 < max(stds) <= 0.1 * 1.05  # spread over [0, max]
+    assert abs(statistics.mean(stds) - 0.05) < 0.015

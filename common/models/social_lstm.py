@@ -247,6 +247,23 @@ def scale_and_reverse(
     return positions_m
 
 
+def add_observation_noise(
+    observed_m: Tensor, window_index: Tensor, generator: torch.Generator, *, max_std_m: float
+) -> Tensor:
+    """Observed positions ``(A, OBS_LEN, 2)`` plus Gaussian noise whose std is drawn per window, uniform in
+    ``[0, max_std_m]``; the future stays clean, so the model learns to forecast the true path from jittery tracks.
+
+    Why: annotation (and tracking) noise differs by scene — ETH and HOTEL's second differences are 3–5×
+    UNIV's and ZARA's, and on HOTEL a velocity averaged over 4 steps beats the last step's (0.24 against
+    0.32 m ADE) — so a model trained mostly on smooth scenes takes a jittery last step at face value. One
+    std per window, from clean to ``max_std_m``, lets the model read the noise level off the window itself.
+    """
+    num_windows = int(window_index.max()) + 1
+    std_m = max_std_m * torch.rand(num_windows, generator=generator)
+    noise_m = torch.randn(observed_m.shape, generator=generator) * std_m[window_index, None, None]
+    return observed_m + noise_m.to(observed_m.dtype)
+
+
 Draw = Callable[[BivariateGaussian], Tensor]
 
 
@@ -457,7 +474,8 @@ class ResidualSocialLstm(TrajectoryModel):
     ``augment`` mirrors and rotates training windows (:func:`rotate_and_mirror`, seeded by ``seed``);
     in the heading frame only the mirroring changes what the model sees. ``scale_jitter`` and
     ``time_reversal`` add what that frame does not give (:func:`scale_and_reverse`, the same
-    generator, after the rotation); both are off by default.
+    generator, after the rotation); both are off by default. ``observation_noise_m`` jitters the
+    observed steps only (:func:`add_observation_noise`), last; off by default.
     """
 
     def __init__(
@@ -471,6 +489,7 @@ class ResidualSocialLstm(TrajectoryModel):
         augment: bool = True,
         scale_jitter: float = 0.0,
         time_reversal: bool = False,
+        observation_noise_m: float = 0.0,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -478,11 +497,14 @@ class ResidualSocialLstm(TrajectoryModel):
             raise ValueError(f"nll_weight must be >= 0, got {nll_weight}")
         if not 0 <= scale_jitter < 1:
             raise ValueError(f"scale_jitter must be in [0, 1), got {scale_jitter}")
+        if not 0 <= observation_noise_m < 1:
+            raise ValueError(f"observation_noise_m must be in [0, 1) m, got {observation_noise_m}")
         self.hidden_dim = hidden_dim
         self.nll_weight = nll_weight
         self.augment = augment
         self.scale_jitter = scale_jitter
         self.time_reversal = time_reversal
+        self.observation_noise_m = observation_noise_m
         self.pooling = SocialPooling(
             grid_size=grid_size, neighborhood_m=neighborhood_m, hidden_dim=hidden_dim, embedding_dim=embedding_dim
         )
@@ -515,6 +537,9 @@ class ResidualSocialLstm(TrajectoryModel):
                 positions_m = scale_and_reverse(positions_m, batch.window_index, self.augment_generator,
                                                 scale_jitter=self.scale_jitter, time_reversal=self.time_reversal)
             observed_m, future_m = positions_m[:, :OBS_LEN], positions_m[:, OBS_LEN:]
+        if self.training and self.observation_noise_m > 0:
+            observed_m = add_observation_noise(observed_m, batch.window_index, self.augment_generator,
+                                               max_std_m=self.observation_noise_m)
         rotation = heading_rotations(observed_m)
         gaussians, steps_m = self._unroll(observed_m, neighbour_pairs(batch.window_index), rotation, lambda g: g.mean)
         true_steps_m = to_heading_frame(torch.cat([observed_m[:, -1:], future_m], 1).diff(dim=1), rotation)
