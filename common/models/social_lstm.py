@@ -253,10 +253,10 @@ def add_observation_noise(
     """Observed positions ``(A, OBS_LEN, 2)`` plus Gaussian noise whose std is drawn per window, uniform in
     ``[0, max_std_m]``; the future stays clean, so the model learns to forecast the true path from jittery tracks.
 
-    Why: annotation (and tracking) noise differs by scene — ETH and HOTEL's second differences are 3–5×
-    UNIV's and ZARA's, and on HOTEL a velocity averaged over 4 steps beats the last step's (0.24 against
-    0.32 m ADE) — so a model trained mostly on smooth scenes takes a jittery last step at face value. One
-    std per window, from clean to ``max_std_m``, lets the model read the noise level off the window itself.
+    Why: annotation (and tracking) noise differs by scene — ETH and HOTEL's tracks are jittier than
+    UNIV's and ZARA's — so a model trained mostly on smooth scenes takes a jittery last step at face
+    value. One std per window, from clean to ``max_std_m``, lets the model read the noise level off the
+    window itself.
     """
     num_windows = int(window_index.max()) + 1
     std_m = max_std_m * torch.rand(num_windows, generator=generator)
