@@ -168,7 +168,8 @@ def noise_update(task: federation_pb2.Task, model: GlobalModel, generator: torch
         task_id=task.task_id,
         base_model_version=task.model_version,
         kind=tensor_pb2.UPDATE_KIND_DELTA,
-        tensors=encode_state(delta, settings.update_encoding, topk_fraction=settings.topk_fraction),
+        tensors=encode_state(delta, settings.update_encoding, topk_fraction=settings.topk_fraction,
+                             topk_dense_max_values=settings.topk_dense_max_values),
         num_examples=EXAMPLES_PER_CLIENT,
         local_steps=1,
     ).SerializeToString()

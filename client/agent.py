@@ -285,10 +285,12 @@ class VehicleAgent:
         if settings.dp_clip_norm > 0:
             sent = private_update(local.tensors, settings.dp_clip_norm, settings.dp_noise_stddev)
         if settings.topk_error_feedback and send_delta and settings.update_encoding == tensor_pb2.ENCODING_TOPK_SPARSE:
-            tensors = self._error_feedback.encode(sent, task.model_version, topk_fraction)
+            tensors = self._error_feedback.encode(sent, task.model_version, topk_fraction, settings.topk_dense_max_values)
         else:
             self._error_feedback.reset()
-            tensors = encode_state(sent, settings.update_encoding, topk_fraction=topk_fraction)
+            tensors = encode_state(
+                sent, settings.update_encoding, topk_fraction=topk_fraction, topk_dense_max_values=settings.topk_dense_max_values
+            )
         update = tensor_pb2.ModelUpdate(
             round=task.round,
             task_id=task.task_id,

@@ -59,11 +59,18 @@ class TopkErrorFeedback:
                 return {name: tensor.clone() for name, tensor in kept.items()}
         return {name: torch.zeros(shape, dtype=dtype) for name, (shape, dtype) in layout.items()}
 
-    def encode(self, delta: Mapping[str, torch.Tensor], base_version: int, topk_fraction: float) -> list[tensor_pb2.Tensor]:
-        """Top-k messages of ``delta`` plus its residual; what they leave out becomes the next residual."""
+    def encode(
+        self, delta: Mapping[str, torch.Tensor], base_version: int, topk_fraction: float, topk_dense_max_values: int = 0
+    ) -> list[tensor_pb2.Tensor]:
+        """Top-k messages of ``delta`` plus its residual; what they leave out becomes the next residual.
+
+        Tensors of at most ``topk_dense_max_values`` values go whole (``encode_state``): nothing of them is left out.
+        """
         carried = self.residual(base_version, delta)
         corrected = {name: tensor + carried[name] if name in carried else tensor for name, tensor in delta.items()}
-        messages = encode_state(corrected, tensor_pb2.ENCODING_TOPK_SPARSE, topk_fraction=topk_fraction)
+        messages = encode_state(
+            corrected, tensor_pb2.ENCODING_TOPK_SPARSE, topk_fraction=topk_fraction, topk_dense_max_values=topk_dense_max_values
+        )
         sent = decode_state(messages)
         left_out = {name: corrected[name] - sent[name] for name in carried}
         self._last = _Residual(base_version, carried, left_out)

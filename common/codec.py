@@ -339,18 +339,25 @@ def decode_tensor(msg: tensor_pb2.Tensor, *, require_finite: bool = True) -> tor
 
 
 def encode_state(
-    state: Mapping[str, torch.Tensor], encoding: int, *, topk_fraction: float = 0.01
+    state: Mapping[str, torch.Tensor], encoding: int, *, topk_fraction: float = 0.01, topk_dense_max_values: int = 0
 ) -> list[tensor_pb2.Tensor]:
-    """Every tensor of a state, in its order; non-floating tensors always go RAW (lossless)."""
-    return [
-        encode_tensor(
-            name,
-            tensor,
-            encoding if tensor.dtype.is_floating_point else tensor_pb2.ENCODING_RAW,
-            topk_fraction=topk_fraction,
-        )
-        for name, tensor in state.items()
-    ]
+    """Every tensor of a state, in its order; non-floating tensors always go RAW (lossless).
+
+    Under top-k, floating tensors of at most ``topk_dense_max_values`` values go RAW too: cut per
+    tensor, a 5-value output bias keeps one value a round and a 640-value output layer a handful,
+    so the few parameters every prediction passes through would learn at a fraction of the rest's
+    pace, for a saving of a few kilobytes.
+    """
+    return [encode_tensor(name, tensor, _encoding_of(tensor, encoding, topk_dense_max_values), topk_fraction=topk_fraction)
+            for name, tensor in state.items()]
+
+
+def _encoding_of(tensor: torch.Tensor, encoding: int, topk_dense_max_values: int) -> int:
+    if not tensor.dtype.is_floating_point:
+        return tensor_pb2.ENCODING_RAW
+    if encoding == tensor_pb2.ENCODING_TOPK_SPARSE and tensor.numel() <= topk_dense_max_values:
+        return tensor_pb2.ENCODING_RAW
+    return encoding
 
 
 def decode_state(tensors: Iterable[tensor_pb2.Tensor], *, require_finite: bool = True) -> dict[str, torch.Tensor]:

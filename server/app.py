@@ -69,6 +69,7 @@ def fit_settings(config: ServerConfig) -> ClientFitSettings:
         client_optimizer=config.client_optimizer,
         client_optimizer_state=config.client_optimizer_state,
         topk_error_feedback=config.topk_error_feedback,
+        topk_dense_max_values=config.topk_dense_max_values,
     )
 
 

@@ -16,6 +16,7 @@ EncodingName = Literal["raw", "fp16", "int8", "topk"]
 LrScheduleName = Literal["constant", "cosine", "step"]
 DpMode = Literal["central", "distributed"]
 DpAccountantName = Literal["rdp", "pld"]
+MAX_TOPK_DENSE_VALUES = 2**32 - 1  # RoundConfig.topk_dense_max_values is a uint32
 
 
 PRIVACY_SETTINGS = (
@@ -78,6 +79,11 @@ class ServerConfig:
     )
     update_encoding: EncodingName = setting("raw", "encoding clients use for their update")
     topk_fraction: float = setting(0.01, "fraction of values a top-k sparse update keeps per tensor")
+    topk_dense_max_values: int = setting(
+        1024,
+        "topk: floating tensors of at most this many values go whole (RAW), so an output layer or a bias is not cut "
+        "to a few of its values; 0: every tensor sparse",
+    )
     topk_error_feedback: bool = setting(
         True,
         "topk deltas: each vehicle adds what top-k left out of its last delta to its next one (error feedback, "
@@ -193,6 +199,7 @@ class ServerConfig:
         require(self.local_epochs >= 1 and self.batch_size >= 1, "local_epochs and batch_size must be >= 1")
         require(self.learning_rate > 0, "learning_rate must be > 0")
         require(0.0 < self.topk_fraction <= 1.0, "topk_fraction must be in (0, 1]")
+        require(0 <= self.topk_dense_max_values <= MAX_TOPK_DENSE_VALUES, f"topk_dense_max_values must be in [0, {MAX_TOPK_DENSE_VALUES}]")
         require(self.heartbeat_interval_s > 0 and self.offline_after_missed_heartbeats >= 1, "heartbeat settings must be positive")
         require(self.max_long_poll_s > 0 and self.no_task_retry_s >= 0, "long-poll settings must be positive")
         require(0 < self.chunk_bytes <= self.max_chunk_bytes, "chunk_bytes must be in (0, max_chunk_bytes]")

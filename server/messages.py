@@ -35,6 +35,7 @@ def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundCon
         client_optimizer=CLIENT_OPTIMIZER_OF_NAME[settings.client_optimizer],
         keep_client_optimizer_state=settings.client_optimizer_state == "keep",
         topk_error_feedback=settings.topk_error_feedback,
+        topk_dense_max_values=settings.topk_dense_max_values,
         dp_clip_norm=settings.dp_clip_norm,
         dp_noise_stddev=settings.dp_noise_stddev,
     )

@@ -38,6 +38,7 @@ class ClientFitSettings:
     client_optimizer: ClientOptimizerName = "adam"
     client_optimizer_state: OptimizerStatePolicy = "reset"
     topk_error_feedback: bool = True  # top-k deltas only: the vehicle carries what top-k dropped into its next delta
+    topk_dense_max_values: int = 0  # top-k only: floating tensors of at most this many values go RAW
     dp_clip_norm: float = 0.0  # > 0 (DP on): the vehicle clips its delta to this L2 norm (fedvru.server.privacy)
     dp_noise_stddev: float = 0.0  # > 0 (distributed DP): the vehicle adds N(0, σ²) per coordinate to its clipped delta
 

@@ -80,7 +80,7 @@ METRICS = ("ade", "fde")
 # ServerConfig settings every federated method takes from flags of the same name: how updates
 # travel, and client-level DP. Every scene's vehicle takes part in every round (the quorum is the
 # fleet), so of the DP settings the benchmark takes all but the quorum.
-ENCODING_SETTINGS = ("update_encoding", "topk_fraction", "topk_error_feedback")
+ENCODING_SETTINGS = ("update_encoding", "topk_fraction", "topk_dense_max_values", "topk_error_feedback")
 BENCHMARK_PRIVACY_SETTINGS = tuple(name for name in PRIVACY_SETTINGS if name != "min_fit_results")
 # ServerConfig settings of the client learning rate over rounds; centralised and local-only training
 # follow the same schedule over their epochs.

@@ -144,3 +144,17 @@ def test_a_vehicle_sends_top_k_deltas_carrying_its_residual(tmp_path: Path) -> N
     assert not same(sent[True][2], sent[False][2])
     for name, tensor in sent[True][2].items():
         assert int((tensor != 0).sum()) <= max(1, math.ceil(0.05 * tensor.numel())), name
+
+
+def test_a_vehicle_sends_tensors_up_to_the_task_s_dense_limit_whole(tmp_path: Path) -> None:
+    connection = _RecordingConnection(_model().state_dict())
+    provider = GivenWindows("walkers", tuple(WINDOWS), tuple(WINDOWS[:4]))
+    sizes = {name: tensor.numel() for name, tensor in _model().state_dict().items()}
+    limit = sorted(sizes.values())[len(sizes) // 2]  # about half the tensors go whole
+    agent = VehicleAgent(ClientConfig(insecure=True, state_dir=tmp_path), provider, connection, threading.Event())
+    agent._handle(_fit_task("dense", connection, 600_000, update_encoding=tensor_pb2.ENCODING_TOPK_SPARSE,
+                            topk_fraction=0.05, topk_dense_max_values=limit))
+    encodings = {message.name: message.encoding for message in connection.updates[-1].tensors}
+    assert {name for name, encoding in encodings.items() if encoding == tensor_pb2.ENCODING_RAW} == {
+        name for name, size in sizes.items() if size <= limit}
+    assert tensor_pb2.ENCODING_TOPK_SPARSE in encodings.values()

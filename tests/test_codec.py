@@ -257,6 +257,19 @@ def test_state_round_trip_sends_non_floating_tensors_raw(encoding: int) -> None:
     assert torch.equal(decoded["mask"], state["mask"])
 
 
+@pytest.mark.parametrize("encoding", [RAW, *LOSSY], ids=tensor_pb2.Encoding.Name)
+def test_top_k_sends_tensors_up_to_the_dense_limit_whole_and_only_top_k(encoding: int) -> None:
+    state = {"small": torch.randn(4), "large": torch.randn(10)}
+    messages = {msg.name: _wire(msg) for msg in encode_state(state, encoding, topk_fraction=0.2, topk_dense_max_values=4)}
+    assert messages["small"].encoding == (RAW if encoding == TOPK else encoding)  # other encodings ignore the limit
+    assert messages["large"].encoding == encoding
+    if encoding == TOPK:
+        assert torch.equal(decode_tensor(messages["small"]), state["small"])
+        assert len(messages["large"].indices) == 2
+    at_limit_zero = [_wire(msg) for msg in encode_state(state, TOPK, topk_fraction=0.2)]
+    assert [msg.encoding for msg in at_limit_zero] == [TOPK, TOPK]
+
+
 # --- sizes and speed -------------------------------------------------------------------------
 
 

@@ -37,6 +37,15 @@ def test_sent_deltas_plus_the_residual_sum_to_the_true_deltas() -> None:
     assert not torch.allclose(_sum(plain, "w"), _sum(deltas, "w"), atol=1e-3)
 
 
+def test_tensors_up_to_the_dense_limit_go_whole_and_owe_nothing() -> None:
+    first, second = _deltas(2)
+    feedback = TopkErrorFeedback()
+    sent = decode_state(feedback.encode(first, base_version=1, topk_fraction=FRACTION, topk_dense_max_values=3))
+    assert torch.equal(sent["b"], first["b"]) and int((sent["w"] != 0).sum()) == 2  # "b" has 3 values, "w" 8
+    residual = feedback.residual(2, second)
+    assert not residual["b"].any() and torch.allclose(residual["w"], first["w"] - sent["w"])
+
+
 def test_a_delta_carries_the_residual_of_the_last_one_across_skipped_versions() -> None:
     first, second = _deltas(2)
     feedback = TopkErrorFeedback()
