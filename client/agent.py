@@ -266,6 +266,7 @@ class VehicleAgent:
                 batch_size=max(1, settings.batch_size),
                 learning_rate=settings.learning_rate,
                 proximal_mu=settings.proximal_mu,
+                proximal_mode="decoupled" if settings.proximal_decoupled else "coupled",
                 time_budget_s=max(0.0, budget_s),
                 seed=self.config.train_seed * 100_003 + task.round,
                 slowdown=self.config.slowdown,

@@ -25,17 +25,17 @@ _sym_db = _symbol_database.Default()
 from fedvru.proto import tensor_pb2 as fedvru_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x66\x65\x64vru/v1/federation.proto\x12\tfedvru.v1\x1a\x16\x66\x65\x64vru/v1/tensor.proto\"\x9d\x01\n\x0fRegisterRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x1a\n\x12num_train_examples\x18\x02 \x01(\x03\x12\x19\n\x11num_test_examples\x18\x03 \x01(\x03\x12\x0e\n\x06\x64omain\x18\x04 \x01(\t\x12\x30\n\x13supported_encodings\x18\x05 \x03(\x0e\x32\x13.fedvru.v1.Encoding\"D\n\x10RegisterResponse\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x1d\n\x15heartbeat_interval_ms\x18\x02 \x01(\r\"%\n\x10HeartbeatRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\x13\n\x11HeartbeatResponse\"!\n\x0cLeaveRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"9\n\x0fPullTaskRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x13\n\x0bmax_wait_ms\x18\x02 \x01(\r\"\x9a\x03\n\x0bRoundConfig\x12\x13\n\x0bproximal_mu\x18\x01 \x01(\x01\x12\x14\n\x0clocal_epochs\x18\x02 \x01(\r\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x15\n\rlearning_rate\x18\x04 \x01(\x01\x12,\n\x0fupdate_encoding\x18\x05 \x01(\x0e\x32\x13.fedvru.v1.Encoding\x12\x15\n\rtopk_fraction\x18\x06 \x01(\x01\x12*\n\x0bupdate_kind\x18\x07 \x01(\x0e\x32\x15.fedvru.v1.UpdateKind\x12\x34\n\x10\x63lient_optimizer\x18\x08 \x01(\x0e\x32\x1a.fedvru.v1.ClientOptimizer\x12#\n\x1bkeep_client_optimizer_state\x18\t \x01(\x08\x12\x1b\n\x13topk_error_feedback\x18\n \x01(\x08\x12\x14\n\x0c\x64p_clip_norm\x18\x0b \x01(\x01\x12\x17\n\x0f\x64p_noise_stddev\x18\x0c \x01(\x01\x12\x1d\n\x15topk_dense_max_values\x18\r \x01(\r\"\xcd\x01\n\x04Task\x12\x0f\n\x07task_id\x18\x01 \x01(\t\x12!\n\x04kind\x18\x02 \x01(\x0e\x32\x13.fedvru.v1.TaskKind\x12\r\n\x05round\x18\x03 \x01(\x03\x12\x15\n\rmodel_version\x18\x04 \x01(\x03\x12\x14\n\x0cmodel_sha256\x18\x05 \x01(\t\x12&\n\x06\x63onfig\x18\x06 \x01(\x0b\x32\x16.fedvru.v1.RoundConfig\x12\x16\n\x0e\x64\x65\x61\x64line_in_ms\x18\x07 \x01(\r\x12\x15\n\rmodel_payload\x18\x08 \x01(\x0c\"f\n\x10PullTaskResponse\x12\x1d\n\x04task\x18\x01 \x01(\x0b\x32\x0f.fedvru.v1.Task\x12\x16\n\x0eretry_after_ms\x18\x02 \x01(\r\x12\x1b\n\x13\x66\x65\x64\x65ration_finished\x18\x03 \x01(\x08\":\n\x14\x44ownloadModelRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x03\"P\n\nModelChunk\x12\x0f\n\x07version\x18\x01 \x01(\x03\x12\x0e\n\x06offset\x18\x02 \x01(\x03\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"G\n\x0cUpdateHeader\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x03\"S\n\x0bUpdateChunk\x12)\n\x06header\x18\x01 \x01(\x0b\x32\x17.fedvru.v1.UpdateHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"2\n\x0eUploadResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06\x64\x65tail\x18\x02 \x01(\t\"\x87\x01\n\x10\x45valuationReport\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x03\x12\x14\n\x0cnum_examples\x18\x04 \x01(\x03\x12\r\n\x05\x61\x64\x65_m\x18\x05 \x01(\x01\x12\r\n\x05\x66\x64\x65_m\x18\x06 \x01(\x01\x12\x0c\n\x04loss\x18\x07 \x01(\x01\"\x0f\n\rEvaluationAck*P\n\x08TaskKind\x12\x19\n\x15TASK_KIND_UNSPECIFIED\x10\x00\x12\x11\n\rTASK_KIND_FIT\x10\x01\x12\x16\n\x12TASK_KIND_EVALUATE\x10\x02*\x86\x01\n\x0f\x43lientOptimizer\x12 \n\x1c\x43LIENT_OPTIMIZER_UNSPECIFIED\x10\x00\x12\x19\n\x15\x43LIENT_OPTIMIZER_ADAM\x10\x01\x12\x18\n\x14\x43LIENT_OPTIMIZER_SGD\x10\x02\x12\x1c\n\x18\x43LIENT_OPTIMIZER_RMSPROP\x10\x03\x32\xf5\x03\n\nFederation\x12\x43\n\x08Register\x12\x1a.fedvru.v1.RegisterRequest\x1a\x1b.fedvru.v1.RegisterResponse\x12\x46\n\tHeartbeat\x12\x1b.fedvru.v1.HeartbeatRequest\x1a\x1c.fedvru.v1.HeartbeatResponse\x12:\n\x05Leave\x12\x17.fedvru.v1.LeaveRequest\x1a\x18.fedvru.v1.LeaveResponse\x12\x43\n\x08PullTask\x12\x1a.fedvru.v1.PullTaskRequest\x1a\x1b.fedvru.v1.PullTaskResponse\x12I\n\rDownloadModel\x12\x1f.fedvru.v1.DownloadModelRequest\x1a\x15.fedvru.v1.ModelChunk0\x01\x12\x43\n\x0cUploadUpdate\x12\x16.fedvru.v1.UpdateChunk\x1a\x19.fedvru.v1.UploadResponse(\x01\x12I\n\x10ReportEvaluation\x12\x1b.fedvru.v1.EvaluationReport\x1a\x18.fedvru.v1.EvaluationAckb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x66\x65\x64vru/v1/federation.proto\x12\tfedvru.v1\x1a\x16\x66\x65\x64vru/v1/tensor.proto\"\x9d\x01\n\x0fRegisterRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x1a\n\x12num_train_examples\x18\x02 \x01(\x03\x12\x19\n\x11num_test_examples\x18\x03 \x01(\x03\x12\x0e\n\x06\x64omain\x18\x04 \x01(\t\x12\x30\n\x13supported_encodings\x18\x05 \x03(\x0e\x32\x13.fedvru.v1.Encoding\"D\n\x10RegisterResponse\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x1d\n\x15heartbeat_interval_ms\x18\x02 \x01(\r\"%\n\x10HeartbeatRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\x13\n\x11HeartbeatResponse\"!\n\x0cLeaveRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\"\x0f\n\rLeaveResponse\"9\n\x0fPullTaskRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x13\n\x0bmax_wait_ms\x18\x02 \x01(\r\"\xb6\x03\n\x0bRoundConfig\x12\x13\n\x0bproximal_mu\x18\x01 \x01(\x01\x12\x14\n\x0clocal_epochs\x18\x02 \x01(\r\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x15\n\rlearning_rate\x18\x04 \x01(\x01\x12,\n\x0fupdate_encoding\x18\x05 \x01(\x0e\x32\x13.fedvru.v1.Encoding\x12\x15\n\rtopk_fraction\x18\x06 \x01(\x01\x12*\n\x0bupdate_kind\x18\x07 \x01(\x0e\x32\x15.fedvru.v1.UpdateKind\x12\x34\n\x10\x63lient_optimizer\x18\x08 \x01(\x0e\x32\x1a.fedvru.v1.ClientOptimizer\x12#\n\x1bkeep_client_optimizer_state\x18\t \x01(\x08\x12\x1b\n\x13topk_error_feedback\x18\n \x01(\x08\x12\x14\n\x0c\x64p_clip_norm\x18\x0b \x01(\x01\x12\x17\n\x0f\x64p_noise_stddev\x18\x0c \x01(\x01\x12\x1d\n\x15topk_dense_max_values\x18\r \x01(\r\x12\x1a\n\x12proximal_decoupled\x18\x0e \x01(\x08\"\xcd\x01\n\x04Task\x12\x0f\n\x07task_id\x18\x01 \x01(\t\x12!\n\x04kind\x18\x02 \x01(\x0e\x32\x13.fedvru.v1.TaskKind\x12\r\n\x05round\x18\x03 \x01(\x03\x12\x15\n\rmodel_version\x18\x04 \x01(\x03\x12\x14\n\x0cmodel_sha256\x18\x05 \x01(\t\x12&\n\x06\x63onfig\x18\x06 \x01(\x0b\x32\x16.fedvru.v1.RoundConfig\x12\x16\n\x0e\x64\x65\x61\x64line_in_ms\x18\x07 \x01(\r\x12\x15\n\rmodel_payload\x18\x08 \x01(\x0c\"f\n\x10PullTaskResponse\x12\x1d\n\x04task\x18\x01 \x01(\x0b\x32\x0f.fedvru.v1.Task\x12\x16\n\x0eretry_after_ms\x18\x02 \x01(\r\x12\x1b\n\x13\x66\x65\x64\x65ration_finished\x18\x03 \x01(\x08\":\n\x14\x44ownloadModelRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x03\"P\n\nModelChunk\x12\x0f\n\x07version\x18\x01 \x01(\x03\x12\x0e\n\x06offset\x18\x02 \x01(\x03\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"G\n\x0cUpdateHeader\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x03\"S\n\x0bUpdateChunk\x12)\n\x06header\x18\x01 \x01(\x0b\x32\x17.fedvru.v1.UpdateHeaderH\x00\x12\x0e\n\x04\x64\x61ta\x18\x02 \x01(\x0cH\x00\x42\t\n\x07payload\"2\n\x0eUploadResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06\x64\x65tail\x18\x02 \x01(\t\"\x87\x01\n\x10\x45valuationReport\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\r\n\x05round\x18\x03 \x01(\x03\x12\x14\n\x0cnum_examples\x18\x04 \x01(\x03\x12\r\n\x05\x61\x64\x65_m\x18\x05 \x01(\x01\x12\r\n\x05\x66\x64\x65_m\x18\x06 \x01(\x01\x12\x0c\n\x04loss\x18\x07 \x01(\x01\"\x0f\n\rEvaluationAck*P\n\x08TaskKind\x12\x19\n\x15TASK_KIND_UNSPECIFIED\x10\x00\x12\x11\n\rTASK_KIND_FIT\x10\x01\x12\x16\n\x12TASK_KIND_EVALUATE\x10\x02*\x86\x01\n\x0f\x43lientOptimizer\x12 \n\x1c\x43LIENT_OPTIMIZER_UNSPECIFIED\x10\x00\x12\x19\n\x15\x43LIENT_OPTIMIZER_ADAM\x10\x01\x12\x18\n\x14\x43LIENT_OPTIMIZER_SGD\x10\x02\x12\x1c\n\x18\x43LIENT_OPTIMIZER_RMSPROP\x10\x03\x32\xf5\x03\n\nFederation\x12\x43\n\x08Register\x12\x1a.fedvru.v1.RegisterRequest\x1a\x1b.fedvru.v1.RegisterResponse\x12\x46\n\tHeartbeat\x12\x1b.fedvru.v1.HeartbeatRequest\x1a\x1c.fedvru.v1.HeartbeatResponse\x12:\n\x05Leave\x12\x17.fedvru.v1.LeaveRequest\x1a\x18.fedvru.v1.LeaveResponse\x12\x43\n\x08PullTask\x12\x1a.fedvru.v1.PullTaskRequest\x1a\x1b.fedvru.v1.PullTaskResponse\x12I\n\rDownloadModel\x12\x1f.fedvru.v1.DownloadModelRequest\x1a\x15.fedvru.v1.ModelChunk0\x01\x12\x43\n\x0cUploadUpdate\x12\x16.fedvru.v1.UpdateChunk\x1a\x19.fedvru.v1.UploadResponse(\x01\x12I\n\x10ReportEvaluation\x12\x1b.fedvru.v1.EvaluationReport\x1a\x18.fedvru.v1.EvaluationAckb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'fedvru.v1.federation_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_TASKKIND']._serialized_start=1698
-  _globals['_TASKKIND']._serialized_end=1778
-  _globals['_CLIENTOPTIMIZER']._serialized_start=1781
-  _globals['_CLIENTOPTIMIZER']._serialized_end=1915
+  _globals['_TASKKIND']._serialized_start=1726
+  _globals['_TASKKIND']._serialized_end=1806
+  _globals['_CLIENTOPTIMIZER']._serialized_start=1809
+  _globals['_CLIENTOPTIMIZER']._serialized_end=1943
   _globals['_REGISTERREQUEST']._serialized_start=66
   _globals['_REGISTERREQUEST']._serialized_end=223
   _globals['_REGISTERRESPONSE']._serialized_start=225
@@ -51,25 +51,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_PULLTASKREQUEST']._serialized_start=407
   _globals['_PULLTASKREQUEST']._serialized_end=464
   _globals['_ROUNDCONFIG']._serialized_start=467
-  _globals['_ROUNDCONFIG']._serialized_end=877
-  _globals['_TASK']._serialized_start=880
-  _globals['_TASK']._serialized_end=1085
-  _globals['_PULLTASKRESPONSE']._serialized_start=1087
-  _globals['_PULLTASKRESPONSE']._serialized_end=1189
-  _globals['_DOWNLOADMODELREQUEST']._serialized_start=1191
-  _globals['_DOWNLOADMODELREQUEST']._serialized_end=1249
-  _globals['_MODELCHUNK']._serialized_start=1251
-  _globals['_MODELCHUNK']._serialized_end=1331
-  _globals['_UPDATEHEADER']._serialized_start=1333
-  _globals['_UPDATEHEADER']._serialized_end=1404
-  _globals['_UPDATECHUNK']._serialized_start=1406
-  _globals['_UPDATECHUNK']._serialized_end=1489
-  _globals['_UPLOADRESPONSE']._serialized_start=1491
-  _globals['_UPLOADRESPONSE']._serialized_end=1541
-  _globals['_EVALUATIONREPORT']._serialized_start=1544
-  _globals['_EVALUATIONREPORT']._serialized_end=1679
-  _globals['_EVALUATIONACK']._serialized_start=1681
-  _globals['_EVALUATIONACK']._serialized_end=1696
-  _globals['_FEDERATION']._serialized_start=1918
-  _globals['_FEDERATION']._serialized_end=2419
+  _globals['_ROUNDCONFIG']._serialized_end=905
+  _globals['_TASK']._serialized_start=908
+  _globals['_TASK']._serialized_end=1113
+  _globals['_PULLTASKRESPONSE']._serialized_start=1115
+  _globals['_PULLTASKRESPONSE']._serialized_end=1217
+  _globals['_DOWNLOADMODELREQUEST']._serialized_start=1219
+  _globals['_DOWNLOADMODELREQUEST']._serialized_end=1277
+  _globals['_MODELCHUNK']._serialized_start=1279
+  _globals['_MODELCHUNK']._serialized_end=1359
+  _globals['_UPDATEHEADER']._serialized_start=1361
+  _globals['_UPDATEHEADER']._serialized_end=1432
+  _globals['_UPDATECHUNK']._serialized_start=1434
+  _globals['_UPDATECHUNK']._serialized_end=1517
+  _globals['_UPLOADRESPONSE']._serialized_start=1519
+  _globals['_UPLOADRESPONSE']._serialized_end=1569
+  _globals['_EVALUATIONREPORT']._serialized_start=1572
+  _globals['_EVALUATIONREPORT']._serialized_end=1707
+  _globals['_EVALUATIONACK']._serialized_start=1709
+  _globals['_EVALUATIONACK']._serialized_end=1724
+  _globals['_FEDERATION']._serialized_start=1946
+  _globals['_FEDERATION']._serialized_end=2447
 # @@protoc_insertion_point(module_scope)

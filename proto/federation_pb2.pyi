@@ -79,7 +79,7 @@ class PullTaskRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ..., max_wait_ms: _Optional[int] = ...) -> None: ...
 
 class RoundConfig(_message.Message):
-    __slots__ = ("proximal_mu", "local_epochs", "batch_size", "learning_rate", "update_encoding", "topk_fraction", "update_kind", "client_optimizer", "keep_client_optimizer_state", "topk_error_feedback", "dp_clip_norm", "dp_noise_stddev", "topk_dense_max_values")
+    __slots__ = ("proximal_mu", "local_epochs", "batch_size", "learning_rate", "update_encoding", "topk_fraction", "update_kind", "client_optimizer", "keep_client_optimizer_state", "topk_error_feedback", "dp_clip_norm", "dp_noise_stddev", "topk_dense_max_values", "proximal_decoupled")
     PROXIMAL_MU_FIELD_NUMBER: _ClassVar[int]
     LOCAL_EPOCHS_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -93,6 +93,7 @@ class RoundConfig(_message.Message):
     DP_CLIP_NORM_FIELD_NUMBER: _ClassVar[int]
     DP_NOISE_STDDEV_FIELD_NUMBER: _ClassVar[int]
     TOPK_DENSE_MAX_VALUES_FIELD_NUMBER: _ClassVar[int]
+    PROXIMAL_DECOUPLED_FIELD_NUMBER: _ClassVar[int]
     proximal_mu: float
     local_epochs: int
     batch_size: int
@@ -106,7 +107,8 @@ class RoundConfig(_message.Message):
     dp_clip_norm: float
     dp_noise_stddev: float
     topk_dense_max_values: int
-    def __init__(self, proximal_mu: _Optional[float] = ..., local_epochs: _Optional[int] = ..., batch_size: _Optional[int] = ..., learning_rate: _Optional[float] = ..., update_encoding: _Optional[_Union[_tensor_pb2.Encoding, str]] = ..., topk_fraction: _Optional[float] = ..., update_kind: _Optional[_Union[_tensor_pb2.UpdateKind, str]] = ..., client_optimizer: _Optional[_Union[ClientOptimizer, str]] = ..., keep_client_optimizer_state: _Optional[bool] = ..., topk_error_feedback: _Optional[bool] = ..., dp_clip_norm: _Optional[float] = ..., dp_noise_stddev: _Optional[float] = ..., topk_dense_max_values: _Optional[int] = ...) -> None: ...
+    proximal_decoupled: bool
+    def __init__(self, proximal_mu: _Optional[float] = ..., local_epochs: _Optional[int] = ..., batch_size: _Optional[int] = ..., learning_rate: _Optional[float] = ..., update_encoding: _Optional[_Union[_tensor_pb2.Encoding, str]] = ..., topk_fraction: _Optional[float] = ..., update_kind: _Optional[_Union[_tensor_pb2.UpdateKind, str]] = ..., client_optimizer: _Optional[_Union[ClientOptimizer, str]] = ..., keep_client_optimizer_state: _Optional[bool] = ..., topk_error_feedback: _Optional[bool] = ..., dp_clip_norm: _Optional[float] = ..., dp_noise_stddev: _Optional[float] = ..., topk_dense_max_values: _Optional[int] = ..., proximal_decoupled: _Optional[bool] = ...) -> None: ...
 
 class Task(_message.Message):
     __slots__ = ("task_id", "kind", "round", "model_version", "model_sha256", "config", "deadline_in_ms", "model_payload")

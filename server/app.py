@@ -60,6 +60,7 @@ GC_YOUNG_THRESHOLD = 50_000
 def fit_settings(config: ServerConfig) -> ClientFitSettings:
     return ClientFitSettings(
         proximal_mu=config.proximal_mu,
+        proximal_mode=config.proximal_mode,
         local_epochs=config.local_epochs,
         batch_size=config.batch_size,
         learning_rate=config.learning_rate,

@@ -10,7 +10,7 @@ from typing import Literal
 
 from fedvru.common.config import require, setting
 from fedvru.common.retry_policy import reconnect_window_s
-from fedvru.common.training.local import ClientOptimizerName, OptimizerStatePolicy
+from fedvru.common.training.local import ClientOptimizerName, OptimizerStatePolicy, ProximalMode
 
 EncodingName = Literal["raw", "fp16", "int8", "topk"]
 LrScheduleName = Literal["constant", "cosine", "step"]
@@ -41,6 +41,13 @@ class ServerConfig:
         "fedprox", "aggregation strategy (fednova: per-step normalised mean of Wang et al. 2020, needs local_steps)"
     )
     proximal_mu: float = setting(0.01, "FedProx proximal coefficient mu sent to clients (fedprox only)")
+    proximal_mode: ProximalMode = setting(
+        "coupled",
+        "fedprox: coupled adds mu (w - w_global) to the loss gradient (the paper's objective; Adam rescales the pull "
+        "per coordinate, so even a small mu holds weights with small gradients); decoupled moves each weight by "
+        "-learning_rate * mu * (w - w_global) at each step, outside the optimiser, what SGD does to the term (as AdamW decouples "
+        "weight decay)",
+    )
     trim_fraction: float = setting(
         0.1,
         "trimmed-mean: fraction beta in [0, 0.5) of a round's K updates dropped at each end of every coordinate "

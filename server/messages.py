@@ -26,6 +26,7 @@ CLIENT_OPTIMIZER_OF_NAME = {
 def round_config_message(settings: ClientFitSettings) -> federation_pb2.RoundConfig:
     return federation_pb2.RoundConfig(
         proximal_mu=settings.proximal_mu,
+        proximal_decoupled=settings.proximal_mode == "decoupled",
         local_epochs=settings.local_epochs,
         batch_size=settings.batch_size,
         learning_rate=settings.learning_rate,

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 SERVER_READY_TIMEOUT_S = 120.0
 CLIENT_EXIT_TIMEOUT_S = 60.0
 OPTIMISATION_SETTINGS = (
-    "model", "model_hparams_json", "learning_rate", "lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma", "client_optimizer",
+    "model", "model_hparams_json", "proximal_mode", "learning_rate", "lr_schedule", "lr_min_fraction", "lr_step_rounds", "lr_step_gamma", "client_optimizer",
     "client_optimizer_state", "server_optimizer", "server_learning_rate", "server_momentum", "server_beta1",
     "server_beta2", "server_tau", "topk_fraction", "topk_dense_max_values", "topk_error_feedback",
 )

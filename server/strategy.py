@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from fedvru.common.training.local import ClientOptimizerName, EvaluationResult, OptimizerStatePolicy
+from fedvru.common.training.local import ClientOptimizerName, EvaluationResult, OptimizerStatePolicy, ProximalMode
 from fedvru.server.config import EncodingName, LrScheduleName
 from fedvru.server.server_optimizers import ServerOptimizer, build_server_optimizer
 
@@ -39,6 +39,7 @@ class ClientFitSettings:
     client_optimizer_state: OptimizerStatePolicy = "reset"
     topk_error_feedback: bool = True  # top-k deltas only: the vehicle carries what top-k dropped into its next delta
     topk_dense_max_values: int = 0  # top-k only: floating tensors of at most this many values go RAW
+    proximal_mode: ProximalMode = "coupled"  # fedprox: the pull through the loss gradient, or after each step
     dp_clip_norm: float = 0.0  # > 0 (DP on): the vehicle clips its delta to this L2 norm (fedvru.server.privacy)
     dp_noise_stddev: float = 0.0  # > 0 (distributed DP): the vehicle adds N(0, σ²) per coordinate to its clipped delta
 

@@ -108,7 +108,7 @@ class TrainingPlan:
     best_of: int = FULL["best_of"]
     window_stride: int = FULL["window_stride"]  # keep every n-th training and validation window
     select_on_validation: bool = True  # keep the epoch / round with the best validation ADE, not the last
-    federation: Mapping[str, object] = field(default_factory=dict)  # ENCODING_SETTINGS and DP settings of every federated method
+    federation: Mapping[str, object] = field(default_factory=dict)  # proximal_mode, ENCODING_SETTINGS and DP settings of every federated method
     schedule: Mapping[str, object] = field(default_factory=dict)  # SCHEDULE_SETTINGS: over rounds, or over epochs
 
     def learning_rates(self, epochs: int) -> tuple[float, ...]:
@@ -648,6 +648,7 @@ def add_training_arguments(parser: argparse.ArgumentParser, default_methods: Seq
     for name in SCHEDULE_SETTINGS:
         add_setting_argument(schedule, ServerConfig, name)
     parser.add_argument("--proximal-mu", type=float, default=TrainingPlan.proximal_mu, help="FedProx mu of slstm-fedprox")
+    add_setting_argument(parser, ServerConfig, "proximal_mode")
     parser.add_argument("--adaptive-server-learning-rate", type=float, default=TrainingPlan.adaptive_server_learning_rate,
                         help="server step size eta of slstm-fedadam and slstm-fedyogi (default: "
                              f"{TrainingPlan.adaptive_server_learning_rate:g})")
@@ -696,7 +697,7 @@ def training_from_args(args: argparse.Namespace) -> tuple[TrainingPlan, RunSetti
         adaptive_server_learning_rate=args.adaptive_server_learning_rate,
         mu_sweep=tuple(float(m) for m in args.mu_sweep.split(",") if m), best_of=_budget(args, "best_of"),
         window_stride=_budget(args, "window_stride"), select_on_validation=args.selection == "best-val",
-        federation={name: getattr(args, name) for name in (*ENCODING_SETTINGS, *BENCHMARK_PRIVACY_SETTINGS)},
+        federation={name: getattr(args, name) for name in ("proximal_mode", *ENCODING_SETTINGS, *BENCHMARK_PRIVACY_SETTINGS)},
         schedule={name: getattr(args, name) for name in SCHEDULE_SETTINGS},
     )
     training.learning_rates(training.epochs)  # the schedule refuses bad settings here, before any training

@@ -158,3 +158,25 @@ def test_a_vehicle_sends_tensors_up_to_the_task_s_dense_limit_whole(tmp_path: Pa
     assert {name for name, encoding in encodings.items() if encoding == tensor_pb2.ENCODING_RAW} == {
         name for name, size in sizes.items() if size <= limit}
     assert tensor_pb2.ENCODING_TOPK_SPARSE in encodings.values()
+
+
+@pytest.mark.parametrize("decoupled", [False, True])
+def test_a_vehicle_trains_with_the_proximal_mode_its_task_names(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, decoupled: bool
+) -> None:
+    import fedvru.client.agent as agent_module
+
+    configs: list[LocalTrainingConfig] = []
+    real_compute_update = agent_module.compute_update
+
+    def recording_compute_update(model, windows, config, **kwargs):  # type: ignore[no-untyped-def]
+        configs.append(config)
+        return real_compute_update(model, windows, config, **kwargs)
+
+    monkeypatch.setattr(agent_module, "compute_update", recording_compute_update)
+    connection = _RecordingConnection(_model().state_dict())
+    provider = GivenWindows("walkers", tuple(WINDOWS), tuple(WINDOWS[:4]))
+    agent = VehicleAgent(ClientConfig(insecure=True, state_dir=tmp_path), provider, connection, threading.Event())
+    agent._handle(_fit_task("prox", connection, 600_000, proximal_mu=0.5, proximal_decoupled=decoupled))
+    assert [(c.proximal_mu, c.proximal_mode) for c in configs] == [(0.5, "decoupled" if decoupled else "coupled")]
+    assert len(connection.updates) == 1

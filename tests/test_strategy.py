@@ -102,3 +102,14 @@ def test_sampling_is_seeded_and_honours_fraction_minimum_and_over_selection() ->
     assert len(draws) > 40  # different rounds draw different subsets
     counts = {cid: sum(cid in d for d in draws) for cid in ids}
     assert min(counts.values()) > 0  # everyone gets picked at some point
+
+
+def test_the_round_config_carries_fedprox_s_proximal_mode_and_the_dense_top_k_limit() -> None:
+    from dataclasses import replace
+
+    from fedvru.server.messages import round_config_message
+
+    settings = replace(SETTINGS, proximal_mode="decoupled", topk_dense_max_values=640)
+    message = round_config_message(FedProx(settings).configure_fit(1))
+    assert message.proximal_decoupled and message.proximal_mu == 0.1 and message.topk_dense_max_values == 640
+    assert not round_config_message(FedProx(SETTINGS).configure_fit(1)).proximal_decoupled

@@ -79,20 +79,29 @@ def test_snapshot_is_a_detached_copy() -> None:
     assert all(torch.equal(snapshot[name], before[name]) for name in snapshot)
 
 
-def test_mu_zero_is_plain_adam_training() -> None:
-    config = LocalTrainingConfig(epochs=2, batch_size=16, learning_rate=1e-3, seed=5, grad_clip_norm=1.0)
-    model = fresh_model()
-    reference = fresh_model()
-    train_local(model, WINDOWS, config)
-    optimizer = torch.optim.Adam(reference.parameters(), lr=config.learning_rate)
+def _reference_training(model: TrajectoryModel, config: LocalTrainingConfig, optimizer: torch.optim.Optimizer,
+                        before_step: object = None) -> None:
+    """The loop train_local runs, with ``before_step(global_params)`` before each optimiser step."""
+    global_params = snapshot_parameters(model)
     rng = np.random.default_rng(config.seed)
     for _ in range(config.epochs):
         order = rng.permutation(len(WINDOWS))
         for start in range(0, len(order), config.batch_size):
             optimizer.zero_grad()
-            reference.loss(collate_windows([WINDOWS[i] for i in order[start : start + config.batch_size]])).backward()
-            nn.utils.clip_grad_norm_(reference.parameters(), config.grad_clip_norm)
+            model.loss(collate_windows([WINDOWS[i] for i in order[start : start + config.batch_size]])).backward()
+            if config.grad_clip_norm is not None:
+                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+            if callable(before_step):
+                before_step(global_params)
             optimizer.step()
+
+
+def test_mu_zero_is_plain_adam_training() -> None:
+    config = LocalTrainingConfig(epochs=2, batch_size=16, learning_rate=1e-3, seed=5, grad_clip_norm=1.0)
+    model = fresh_model()
+    reference = fresh_model()
+    train_local(model, WINDOWS, config)
+    _reference_training(reference, config, torch.optim.Adam(reference.parameters(), lr=config.learning_rate))
     assert_same_weights(model, reference)
 
 
@@ -104,6 +113,51 @@ def test_large_mu_keeps_weights_near_the_global_model() -> None:
         train_local(model, WINDOWS, LocalTrainingConfig(epochs=2, learning_rate=3e-3, proximal_mu=mu))
         drift[mu] = distance_to(model, global_params)
     assert drift[10.0] < 0.5 * drift[0.0]
+
+
+def test_decoupled_proximal_pull_comes_before_each_adam_step_on_the_loss_alone() -> None:
+    mu = 0.5
+    config = LocalTrainingConfig(epochs=1, batch_size=16, learning_rate=1e-2, proximal_mu=mu, proximal_mode="decoupled",
+                                 grad_clip_norm=None, seed=3)
+    model, reference = fresh_model(), fresh_model()
+    train_local(model, WINDOWS, config)
+
+    def pull(global_params: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            for name, param in reference.named_parameters():
+                param -= config.learning_rate * mu * (param - global_params[name])
+
+    _reference_training(reference, config, torch.optim.Adam(reference.parameters(), lr=config.learning_rate), pull)
+    for (name, x), y in zip(model.state_dict().items(), reference.state_dict().values(), strict=True):
+        assert torch.allclose(x, y, atol=1e-6), name
+
+
+def test_under_sgd_the_decoupled_pull_is_the_paper_s_proximal_step() -> None:
+    trained = []
+    for mode in ("coupled", "decoupled"):
+        model = fresh_model()
+        train_local(model, WINDOWS, LocalTrainingConfig(epochs=2, learning_rate=0.01, proximal_mu=2.0, proximal_mode=mode,
+                                                        optimizer="sgd", grad_clip_norm=None))
+        trained.append(model)
+    for (name, x), y in zip(trained[0].state_dict().items(), trained[1].state_dict().values(), strict=True):
+        assert torch.allclose(x, y, atol=1e-5), name
+
+
+def test_under_adam_a_small_coupled_mu_holds_weights_the_decoupled_one_lets_go() -> None:
+    drift = {}
+    for mode, mu in (("fedavg", 0.0), ("coupled", 0.01), ("decoupled", 0.01)):
+        model = fresh_model()
+        global_params = snapshot_parameters(model)
+        train_local(model, WINDOWS, LocalTrainingConfig(epochs=3, learning_rate=3e-3, proximal_mu=mu,
+                                                        proximal_mode="coupled" if mode == "fedavg" else mode))
+        drift[mode] = distance_to(model, global_params)
+    assert drift["decoupled"] == pytest.approx(drift["fedavg"], rel=0.01)
+    assert drift["coupled"] < 0.95 * drift["fedavg"]  # 0.92 here: Adam takes the pull at a full step
+
+
+def test_proximal_mode_must_be_known() -> None:
+    with pytest.raises(ValueError, match="proximal_mode"):
+        LocalTrainingConfig(proximal_mode="sideways")  # type: ignore[arg-type]
 
 
 def test_same_seed_same_weights_other_seed_other_weights() -> None:

@@ -26,6 +26,8 @@ from fedvru.common.data.windows import SceneWindow
 
 ClientOptimizerName = Literal["sgd", "adam", "rmsprop"]
 OptimizerStatePolicy = Literal["reset", "keep"]  # a fresh local optimiser every round, or the last round's buffers
+ProximalMode = Literal["coupled", "decoupled"]  # FedProx's pull through the loss gradient, or after the step
+PROXIMAL_MODES: tuple[str, ...] = ("coupled", "decoupled")
 CLIENT_OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
     "adam": torch.optim.Adam,
     "sgd": torch.optim.SGD,  # plain: no momentum, no weight decay
@@ -41,6 +43,7 @@ class LocalTrainingConfig:
     batch_size: int = 16  # windows per batch (agents of a window stay together)
     learning_rate: float = 1e-3
     proximal_mu: float = 0.0  # FedProx mu; 0 = FedAvg
+    proximal_mode: ProximalMode = "coupled"  # how the proximal pull reaches the weights (see _fedprox_step)
     time_budget_s: float | None = None  # stop early, keep the partial work
     grad_clip_norm: float | None = 1.0
     seed: int = 0
@@ -51,6 +54,8 @@ class LocalTrainingConfig:
     epoch_learning_rates: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.proximal_mode not in PROXIMAL_MODES:
+            raise ValueError(f"proximal_mode must be one of {', '.join(PROXIMAL_MODES)}, got {self.proximal_mode!r}")
         if self.optimizer not in CLIENT_OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {', '.join(CLIENT_OPTIMIZERS)}, got {self.optimizer!r}")
         if self.epoch_learning_rates and (
@@ -233,17 +238,36 @@ def _fedprox_step(
     global_params: Mapping[str, Tensor],
     config: LocalTrainingConfig,
 ) -> float:
-    """One optimiser step on the FedProx objective; returns the task loss (without the proximal term)."""
+    """One optimiser step on the FedProx objective; returns the task loss (without the proximal term).
+
+    ``coupled``: the term's gradient ``mu (w - w_global)`` joins the loss gradient, as in the paper,
+    whose local solver is SGD. Adam and RMSprop divide each coordinate's gradient by its own running
+    scale, so wherever the loss gradient is small the pull is taken at a full step whatever mu is.
+    ``decoupled``: each weight is moved by ``-lr mu (w - w_global)``, the pull SGD applies, and the
+    optimiser then steps on the loss gradient alone, the way AdamW decouples weight decay from Adam
+    (Loshchilov & Hutter, ICLR 2019). Under SGD without clipping the two are the same step.
+    """
     optimizer.zero_grad(set_to_none=True)
     task_loss = model.loss(batch)
     objective = task_loss
-    if config.proximal_mu > 0:
+    coupled = config.proximal_mu > 0 and config.proximal_mode == "coupled"
+    if coupled:
         objective = task_loss + config.proximal_mu / 2 * proximal_term(model, global_params)
     objective.backward()
     if config.grad_clip_norm is not None:
         nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+    if config.proximal_mu > 0 and not coupled:
+        _pull_towards(model, global_params, optimizer.param_groups[0]["lr"] * config.proximal_mu)
     optimizer.step()
     return float(task_loss.detach())
+
+
+def _pull_towards(model: nn.Module, global_params: Mapping[str, Tensor], fraction: float) -> None:
+    """Move every trainable weight ``fraction`` of the way back to its global value."""
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if param.requires_grad:
+                param.sub_(param - global_params[name], alpha=fraction)
 
 
 def evaluate(
