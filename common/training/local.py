@@ -26,7 +26,7 @@ from fedvru.common.data.windows import SceneWindow
 
 ClientOptimizerName = Literal["sgd", "adam", "rmsprop"]
 OptimizerStatePolicy = Literal["reset", "keep"]  # a fresh local optimiser every round, or the last round's buffers
-ProximalMode = Literal["coupled", "decoupled"]  # FedProx's pull through the loss gradient, or after the step
+ProximalMode = Literal["coupled", "decoupled"]  # FedProx's pull through the loss gradient, or outside the optimiser
 PROXIMAL_MODES: tuple[str, ...] = ("coupled", "decoupled")
 CLIENT_OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
     "adam": torch.optim.Adam,
